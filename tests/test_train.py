@@ -181,3 +181,26 @@ def test_ddp_two_cpu_processes_with_torchrun(tmp_path):
     # one process writes: exactly one start record, one end record
     kinds = [json.loads(line)["kind"] for line in (out / "log.jsonl").read_text().splitlines()]
     assert kinds.count("start") == 1 and kinds.count("end") == 1
+
+
+def test_soft_iou_loss_tracks_overlap_and_ignores_ignored_pixels():
+    import torch.nn.functional as F
+    from mininet.train.losses import segmentation_loss, soft_iou_loss
+    y = torch.zeros(2, 8, 8, dtype=torch.long)
+    y[:, 2:5, 2:5] = 1
+    perfect = (F.one_hot(y, 2).permute(0, 3, 1, 2).float() - 0.5) * 40
+    assert float(soft_iou_loss(perfect, y, 255)) < 0.05
+    assert float(soft_iou_loss(-perfect, y, 255)) > 0.95
+    # wrong predictions on ignored pixels change nothing
+    y_ign = y.clone()
+    y_ign[:, 6:, 6:] = 255
+    bad = perfect.clone()
+    bad[:, :, 6:, 6:] = bad[:, :, 6:, 6:].flip(1)
+    assert abs(float(soft_iou_loss(bad, y_ign, 255)) - float(soft_iou_loss(perfect, y_ign, 255))) < 1e-6
+    # weight 0 is the paper's weighted cross-entropy exactly; the IoU term has a gradient
+    logits = torch.randn(2, 2, 8, 8, requires_grad=True)
+    cw = torch.tensor([0.9, 1.3])
+    assert torch.allclose(segmentation_loss(logits, y, cw, 255, 0.0), F.cross_entropy(logits, y, weight=cw, ignore_index=255))
+    soft_iou_loss(logits, y, 255).backward()
+    assert logits.grad is not None and float(logits.grad.abs().sum()) > 0
+    assert float(segmentation_loss(logits, torch.full_like(y, 255), cw, 255, 1.0)) == 0.0

@@ -19,7 +19,6 @@ from typing import Any
 import numpy as np
 import torch
 import torch.distributed as dist
-import torch.nn.functional as F
 from torch.utils.data import DataLoader, Sampler
 
 from edge.contract import preprocess
@@ -29,6 +28,7 @@ from mininet.data.datasets import MixtureDataset, build_source, median_frequency
 from mininet.data.icdar2015 import IGNORE_INDEX
 from mininet.evaluation import SegmentationMetrics
 from mininet.models import get_model
+from mininet.train.losses import segmentation_loss
 
 __all__ = ["train", "poly_lr", "validate", "hardware_description"]
 
@@ -241,6 +241,7 @@ def train(config: dict, out_dir: str | Path, resume: str | Path | None = None,
     if world > 1:
         net = torch.nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
     cw = torch.tensor(class_weights, device=device)
+    iou_weight = float(tcfg.get("iou_loss_weight") or 0.0)
 
     loader = DataLoader(
         dataset, batch_size=local_batch, sampler=_IndexSampler(start, stop, local_batch, rank, world),
@@ -288,10 +289,7 @@ def train(config: dict, out_dir: str | Path, resume: str | Path | None = None,
         t0 = time.perf_counter()
         x, y = x.to(device, non_blocking=True), y.to(device, non_blocking=True)
         logits = net(x)
-        if bool((y != IGNORE_INDEX).any()):
-            loss = F.cross_entropy(logits, y, weight=cw, ignore_index=IGNORE_INDEX)
-        else:  # an all-ignore batch has no gradient; keep DDP ranks in step with a zero loss
-            loss = logits.sum() * 0.0
+        loss = segmentation_loss(logits, y, cw, IGNORE_INDEX, iou_weight)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
