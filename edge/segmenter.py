@@ -7,12 +7,20 @@ caller, so a model trained at another size or colour order cannot be fed wrongly
 Thread settings matter on a 2-core companion computer: ``intra_op_threads`` workers with spinning
 off (a spinning pool burns a core even while it waits, stealing it from capture and telemetry) and
 one inter-op thread (the graph is a chain; parallel branches buy nothing).
+
+A batch (the keyframe selector's Q candidates) is split across the threads instead of splitting
+each operator (``batch_parallel``, the default): one single-threaded session run concurrently on
+each part. MiniNet's small depthwise/pointwise ops parallelise poorly inside ORT, so this costs
+≈ 20 % less CPU per frame and ≈ 20 % less wall time than ORT's own 2 threads at 512×256
+(bench/keyframes.py). A single image then runs on one thread.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import threading
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -63,6 +71,7 @@ class Segmenter:
         spinning: bool = False,
         target_class: str = "text",
         providers: tuple[str, ...] = ("CPUExecutionProvider",),
+        batch_parallel: bool = True,
     ):
         import onnxruntime as ort
 
@@ -70,7 +79,9 @@ class Segmenter:
         if not path.is_file():
             raise SegmenterError(f"model not found: {path}")
         opts = ort.SessionOptions()
-        opts.intra_op_num_threads = int(intra_op_threads)
+        workers = max(1, int(intra_op_threads))
+        self._batch_workers = workers if batch_parallel else 1
+        opts.intra_op_num_threads = 1 if self._batch_workers > 1 else workers
         opts.inter_op_num_threads = int(inter_op_threads)
         opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
         opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
@@ -83,7 +94,12 @@ class Segmenter:
         except Exception as exc:  # ORT raises its own exception types for corrupt/invalid graphs
             first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
             raise SegmenterError(f"cannot load model {path}: {first}") from exc
-        self.threads = {"intra_op": int(intra_op_threads), "inter_op": int(inter_op_threads), "spinning": spinning}
+        self.threads = {"intra_op": opts.intra_op_num_threads, "inter_op": int(inter_op_threads), "spinning": spinning,
+                        "batch_workers": self._batch_workers}
+        self._pool: ThreadPoolExecutor | None = None
+        self._pool_lock = threading.Lock()
+        if self._batch_workers > 1:
+            self._workers()  # started now, like ORT's own pool: they inherit the caller's CPU mask
         self.info = self._read_info(path)
         if target_class not in self.info.class_names:
             raise SegmenterError(
@@ -154,20 +170,46 @@ class Segmenter:
         return preprocess(frames_bgr, self.info.input_size, self.info.contract, input_order="BGR")
 
     def run(self, batch: np.ndarray) -> np.ndarray:
-        """Raw model output (N, C, H, W) for a prepared batch, in one call when the graph allows it."""
+        """Raw model output (N, C, H, W) for a prepared batch."""
         n = batch.shape[0]
-        if self.info.batch_dim is None or self.info.batch_dim == n:
-            return self.session.run(None, {self._input_name: batch})[0]
-        # A graph exported with a fixed batch size: feed it in chunks of that size (padded).
         b = self.info.batch_dim
-        outs = []
-        for i in range(0, n, b):
-            chunk = batch[i : i + b]
-            if chunk.shape[0] < b:
-                pad = np.zeros((b - chunk.shape[0],) + chunk.shape[1:], dtype=chunk.dtype)
-                chunk = np.concatenate([chunk, pad])
-            outs.append(self.session.run(None, {self._input_name: chunk})[0])
-        return np.concatenate(outs)[:n]
+        if b is None:
+            parts = np.array_split(batch, min(n, self._batch_workers)) if n > 1 else [batch]
+        else:
+            # A graph exported with a fixed batch size: feed it in chunks of that size (padded).
+            parts = []
+            for i in range(0, n, b):
+                chunk = batch[i : i + b]
+                if chunk.shape[0] < b:
+                    pad = np.zeros((b - chunk.shape[0],) + chunk.shape[1:], dtype=chunk.dtype)
+                    chunk = np.concatenate([chunk, pad])
+                parts.append(chunk)
+        if len(parts) == 1:
+            out = [self._run_one(parts[0])]
+        else:
+            # session.run releases the GIL and is safe to call concurrently on one session
+            out = list(self._workers().map(self._run_one, parts))
+        return (out[0] if len(out) == 1 else np.concatenate(out))[:n]
+
+    def _run_one(self, x: np.ndarray) -> np.ndarray:
+        return self.session.run(None, {self._input_name: x})[0]
+
+    def _workers(self) -> ThreadPoolExecutor:
+        with self._pool_lock:
+            if self._pool is None:
+                self._pool = ThreadPoolExecutor(self._batch_workers, thread_name_prefix="segmenter")
+                # the executor spawns threads on demand; a barrier makes it start all of them now
+                barrier = threading.Barrier(self._batch_workers)
+                for f in [self._pool.submit(barrier.wait, 10.0) for _ in range(self._batch_workers)]:
+                    f.result()
+            return self._pool
+
+    def close(self) -> None:
+        """Stop the batch worker threads (they are also stopped at interpreter exit)."""
+        with self._pool_lock:
+            if self._pool is not None:
+                self._pool.shutdown(wait=True)
+                self._pool = None
 
     def masks(self, frames_bgr: list[np.ndarray]) -> np.ndarray:
         """Boolean (N, H, W) masks of ``target_class`` at the model's resolution, in one model call."""

@@ -426,7 +426,7 @@ def test_inference_threads_are_pinned(model_path):
     before = set(_task_cpus())
     seg = d._load_segmenter(d.config.model)
     new = {tid: cpus for tid, cpus in _task_cpus().items() if tid not in before}
-    assert seg.threads["intra_op"] == 2
-    assert new, "ONNX Runtime started no worker thread"
-    assert set(new.values()) == {str(allowed[-1])}  # ORT's workers inherited the pinned mask
+    assert seg.threads["intra_op"] * seg.threads["batch_workers"] == 2
+    assert new, "the segmenter started no worker thread"
+    assert set(new.values()) == {str(allowed[-1])}  # the inference workers inherited the pinned mask
     assert sorted(os.sched_getaffinity(0)) == allowed  # and the calling thread got its own back

@@ -171,3 +171,17 @@ def test_real_mininet_export_runs_a_batch(tmp_path):
     assert logits.shape == (3, 2, 64, 128)
     masks = seg.masks_from_logits(logits)
     np.testing.assert_array_equal(masks, logits[:, 1] > logits[:, 0])
+
+
+def test_batch_parallel_matches_one_call_and_uses_one_ort_thread_per_worker(tmp_path):
+    path = make_mininet_model(tmp_path / "mininet.onnx")
+    par = Segmenter(path, intra_op_threads=2)
+    ref = Segmenter(path, intra_op_threads=2, batch_parallel=False)
+    assert par.threads["intra_op"] == 1 and par.threads["batch_workers"] == 2
+    assert ref.threads["intra_op"] == 2 and ref.threads["batch_workers"] == 1
+    frames = [np.random.default_rng(i).integers(0, 255, (90, 160, 3), dtype=np.uint8) for i in range(5)]
+    for n in (1, 2, 5):
+        batch = par.prepare(frames[:n])
+        np.testing.assert_allclose(par.run(batch), ref.run(batch), rtol=1e-5, atol=1e-5)
+    par.close()
+    assert par.run(par.prepare(frames[:3])).shape == (3, 2, 64, 128)  # the pool restarts on demand
