@@ -47,12 +47,16 @@ STAGES = ("resize", "trigger", "blur", "brightness", "semantic_prep", "semantic_
 def downscale(img: np.ndarray, width: int, height: int) -> np.ndarray:
     """Anti-aliased downscale at a fraction of INTER_AREA's cost.
 
-    Bilinear resampling at exactly half size averages each 2×2 block, i.e. it *is* an area filter;
-    halving until within 2× of the target and finishing bilinearly costs ≈ 0.5 ms for 960×506 →
-    320×169 where OpenCV 5's INTER_AREA takes ≈ 1.8 ms (measured here, one thread).
+    Bilinear resampling at exactly half size averages each pair of pixels, i.e. it *is* an area
+    filter; halving each axis while it is at least twice its target and finishing bilinearly
+    costs ≈ 0.4 ms for 960×506 → 320×169 where OpenCV 5's INTER_AREA takes ≈ 1.8 ms, and 0.07 ms
+    for 320×169 → 112×112 against 0.22 ms (measured here, one thread; the blur score of the two
+    112×112 copies correlates at 0.9998 over the text video).
     """
-    while img.shape[1] >= 2 * width and img.shape[0] >= 2 * height:
-        img = cv2.resize(img, (img.shape[1] // 2, img.shape[0] // 2), interpolation=cv2.INTER_LINEAR)
+    while img.shape[1] >= 2 * width or img.shape[0] >= 2 * height:
+        w = img.shape[1] // 2 if img.shape[1] >= 2 * width else img.shape[1]
+        h = img.shape[0] // 2 if img.shape[0] >= 2 * height else img.shape[0]
+        img = cv2.resize(img, (w, h), interpolation=cv2.INTER_LINEAR)
     if (img.shape[1], img.shape[0]) == (width, height):
         return img
     return cv2.resize(img, (width, height), interpolation=cv2.INTER_LINEAR)
@@ -125,6 +129,7 @@ class _Entry:
     pose: Pose | None
     blur: float
     brightness: float
+    half: np.ndarray | None = None  # the frame at half size, when push made one (the model may start from it)
 
 
 class KeyframeSelector:
@@ -204,9 +209,12 @@ class KeyframeSelector:
         h, w = frame_bgr.shape[:2]
         tw = min(cfg.track_width, w)
         th = max(8, int(round(h * tw / w)))
-        small = downscale(frame_bgr, tw, th)
+        half = None
+        if w >= 2 * tw and h >= 2 * th:
+            half = cv2.resize(frame_bgr, (w // 2, h // 2), interpolation=cv2.INTER_LINEAR)
+        small = downscale(frame_bgr if half is None else half, tw, th)
         gray = cv2.cvtColor(small, cv2.COLOR_BGR2GRAY)
-        q112 = cv2.resize(small, QUALITY_SIZE, interpolation=cv2.INTER_AREA)
+        q112 = downscale(small, *QUALITY_SIZE)
         g112 = cv2.cvtColor(q112, cv2.COLOR_BGR2GRAY)
         s = self._tock("resize", s)
         reason = self.trigger.update(gray, t, pose)
@@ -216,7 +224,7 @@ class KeyframeSelector:
         bright = brightness_raw(q112)
         self._tock("brightness", s)
 
-        self._buffer.append(_Entry(idx, float(t), frame_bgr, pose, blur, bright))
+        self._buffer.append(_Entry(idx, float(t), frame_bgr, pose, blur, bright, half))
         if self.on_frame is not None:
             self.on_frame(
                 {"index": idx, "t": float(t), "blur": blur, "brightness": bright, "base": reason,
@@ -275,7 +283,7 @@ class KeyframeSelector:
             else:
                 picks = np.unique(((np.arange(q) + 0.5) * n / q).astype(int).clip(0, n - 1))
             s = self._tock("select", s)
-            batch = self.segmenter.prepare([cands[i].image for i in picks])
+            batch = self.segmenter.prepare([self._model_source(cands[i]) for i in picks])
             s = self._tock("semantic_prep", s)
             logits = self.segmenter.run(batch)
             s = self._tock("semantic_model", s)
@@ -309,6 +317,14 @@ class KeyframeSelector:
             evaluated,
             next((c.image for c in cands if c.index == win.base), None),
         )
+
+    def _model_source(self, e: _Entry) -> np.ndarray:
+        """The half-size copy when it still covers the model's input (area-resizing a quarter of
+        the pixels: 0.5 ms instead of 1.4 for 960×506 → 256×128), else the frame itself."""
+        size = getattr(self.segmenter, "input_size", None)
+        if e.half is not None and size is not None and e.half.shape[1] >= size[0] and e.half.shape[0] >= size[1]:
+            return e.half
+        return e.image
 
     def _keyframe(self, e: _Entry, win: Window, reason: str, quality, sem, frac, evaluated, base_image) -> Keyframe:
         return Keyframe(
