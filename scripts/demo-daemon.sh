@@ -7,8 +7,9 @@
 #   scripts/demo-daemon.sh [--seconds N]        (MODEL=path/to/model.onnx to choose the model)
 #
 # Model: $MODEL if set; else the shipped text model (models/mininet-text/*.pt), or failing that the
-# briefly trained models/dev/mininet-text-quick.pt, exported with edge-export; else, with a warning, an untrained MiniNet (the plumbing
-# runs the same, but its text scores mean nothing).
+# briefly trained models/dev/mininet-text-quick.pt, exported with edge-export as the selection
+# model the docs recommend (INT8 at 256x128, dynamic batch: docs/keyframes.md, "Cost"); else, with
+# a warning, an untrained MiniNet (the plumbing runs the same, but its text scores mean nothing).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
@@ -23,9 +24,10 @@ if [[ -z "$model" ]]; then
     [[ -n "$ckpt" ]] || ckpt=models/dev/mininet-text-quick.pt
     if [[ -f "$ckpt" ]]; then
         echo "demo-daemon: exporting $ckpt with edge-export" >&2
-        .venv/bin/edge-export "$ckpt" -o "$out/model" >"$out/export.log" 2>&1 \
+        .venv/bin/edge-export "$ckpt" -o "$out/model" --input-size 256x128 --batch dynamic \
+            --int8 --calib edge/samples/text_sign.mp4 >"$out/export.log" 2>&1 \
             || { echo "demo-daemon: edge-export failed, see $out/export.log" >&2; exit 1; }
-        model="$out/model/model.onnx"
+        model="$out/model/model.int8.onnx"
     else
         echo "demo-daemon: WARNING: $ckpt not found; using an UNTRAINED MiniNet (scores are meaningless)" >&2
         model="$out/untrained-mininet.onnx"
