@@ -113,7 +113,7 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
         first = str(e).strip().splitlines()[0]
         raise CheckpointError(f"{path}: weights do not fit {data['arch']} with {data['num_classes']} classes: {first}") from None
     model.eval()
-    meta = {k: v for k, v in data.items() if k != "model"}
+    meta = {k: v for k, v in data.items() if k not in ("model", "model_train")}
     n = int(meta["num_classes"])
     meta.setdefault("class_names", ["background", "text"] if n == 2 else [f"class_{i}" for i in range(n)])
     meta["input_size"] = [int(v) for v in meta.get("input_size") or (512, 256)]
@@ -125,7 +125,7 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
     return model, meta
 
 
-_RESUME_ONLY = ("optimizer", "scheduler", "rng")
+_RESUME_ONLY = ("optimizer", "scheduler", "rng", "model_train")
 
 
 def release_checkpoint(src: str | Path, dst: str | Path) -> Path:

@@ -85,9 +85,29 @@ def test_config_rejects_typos_and_applies_overrides(tmp_path):
         load_config(tmp_path / "broken.toml")
 
 
-def test_shipped_recipe_parses_and_keeps_test_images_out():
-    c = load_config(REPO / "configs" / "mininet-text.toml")
-    assert c["train"]["lr"] == 1e-3 and c["model"]["input_size"] == [512, 256]
+def test_resume_with_weight_average_is_exact_and_ships_the_average(tmp_path):
+    cfg = load_config(write_recipe(tmp_path, iterations=4, extra="ema_decay = 0.5\niou_loss_weight = 1.0"))
+    train(cfg, tmp_path / "straight", progress=False)
+    train(cfg, tmp_path / "split", progress=False, stop_at=2)
+    train(cfg, tmp_path / "split", resume="auto", progress=False)
+    a = read_checkpoint(tmp_path / "straight" / "last.pt")
+    b = read_checkpoint(tmp_path / "split" / "last.pt")
+    for key in ("model", "model_train"):
+        for k, v in a[key].items():
+            assert torch.equal(v, b[key][k]), (key, k)
+    # the shipped weights are the average, not the last step's
+    assert any(not torch.equal(v, a["model_train"][k]) for k, v in a["model"].items() if v.dtype.is_floating_point)
+    release_checkpoint(tmp_path / "straight" / "last.pt", tmp_path / "rel.pt")
+    rel = read_checkpoint(tmp_path / "rel.pt")
+    assert "model_train" not in rel and all(torch.equal(v, a["model"][k]) for k, v in rel["model"].items())
+    model, meta = load_checkpoint(tmp_path / "straight" / "best.pt")
+    assert "model_train" not in meta
+
+
+@pytest.mark.parametrize("recipe", ["mininet-text.toml", "mininet-text-finetune.toml", "mininet-text-iou.toml"])
+def test_shipped_recipe_parses_and_keeps_test_images_out(recipe):
+    c = load_config(REPO / "configs" / recipe)
+    assert 0 < c["train"]["lr"] <= 1e-3 and c["model"]["input_size"] == [512, 256]
     from mininet.data.icdar2015 import parse_id_ranges
     used = set()
     for src in c["data"]["train"] + [c["data"]["val"]]:

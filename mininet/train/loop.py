@@ -90,6 +90,45 @@ def validate(model: torch.nn.Module, source, size: tuple[int, int], num_classes:
     return {k: (round(v, 3) if isinstance(v, float) else v) for k, v in out.items()}
 
 
+class WeightAverage:
+    """Exponential moving average of the weights (``train.ema_decay``; 0 = off, the paper's recipe).
+
+    With batches of 8 on a CPU the weights wander from step to step (validation IoU on 10 images
+    moved by ±6 points between checkpoints 500 iterations apart); the average is the steadier
+    model, so it is what validation scores and what the checkpoint ships as ``model``. The decay
+    warms up as min(d, (1 + k) / (10 + k)) so early averages are not dominated by the start."""
+
+    def __init__(self, model: torch.nn.Module, decay: float, state: dict | None = None):
+        if not 0.0 <= decay < 1.0:
+            raise ValueError(f"train.ema_decay must be in [0, 1), not {decay}")
+        self.enabled = decay > 0
+        self.decay = decay
+        self._model = model
+        self._eval: torch.nn.Module | None = None
+        self._avg = {k: v.detach().clone() for k, v in (state or model.state_dict()).items()} if self.enabled else {}
+
+    @torch.no_grad()
+    def update(self, step: int) -> None:
+        if not self.enabled:
+            return
+        d = min(self.decay, (1 + step) / (10 + step))
+        for k, v in self._model.state_dict().items():
+            if v.dtype.is_floating_point:
+                self._avg[k].mul_(d).add_(v.detach(), alpha=1 - d)
+            else:
+                self._avg[k].copy_(v)
+
+    def state_dict(self) -> dict:
+        return {k: v.clone() for k, v in self._avg.items()}
+
+    def model(self) -> torch.nn.Module:
+        if self._eval is None:
+            import copy
+            self._eval = copy.deepcopy(self._model)
+        self._eval.load_state_dict(self._avg)
+        return self._eval
+
+
 def _plot(log_path: Path, png_path: Path) -> None:
     import matplotlib
     matplotlib.use("Agg")
@@ -202,6 +241,7 @@ def train(config: dict, out_dir: str | Path, resume: str | Path | None = None,
     val_source = build_source(dcfg["val"], size) if (dcfg.get("val") and main) else None
 
     start, best, best_it, elapsed = 0, -math.inf, -1, 0.0
+    ema_resume = None
     resume_path = None
     if resume == "auto":
         resume_path = out_dir / "last.pt" if (out_dir / "last.pt").is_file() else None
@@ -212,7 +252,11 @@ def train(config: dict, out_dir: str | Path, resume: str | Path | None = None,
         if ck.get("config_hash") != config_hash(config):
             print(f"edge-train: warning: resuming {resume_path} with a config that differs from the one it was "
                   f"trained with", file=sys.stderr)
-        model.load_state_dict(ck["model"])
+        # with EMA, "model" holds the averaged weights (what is validated and shipped) and
+        # "model_train" the optimiser's own; without, "model" is both
+        model.load_state_dict(ck.get("model_train") or ck["model"])
+        if ck.get("model_train") is not None:
+            ema_resume = ck["model"]
         opt.load_state_dict(ck["optimizer"])
         sched.load_state_dict(ck["scheduler"])
         class_weights = np.asarray(ck["class_weights"], np.float32)
@@ -242,6 +286,7 @@ def train(config: dict, out_dir: str | Path, resume: str | Path | None = None,
         net = torch.nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
     cw = torch.tensor(class_weights, device=device)
     iou_weight = float(tcfg.get("iou_loss_weight") or 0.0)
+    ema = WeightAverage(model, float(tcfg.get("ema_decay") or 0.0), ema_resume)
 
     loader = DataLoader(
         dataset, batch_size=local_batch, sampler=_IndexSampler(start, stop, local_batch, rank, world),
@@ -263,7 +308,8 @@ def train(config: dict, out_dir: str | Path, resume: str | Path | None = None,
     def checkpoint(it: int, metrics: dict, path: Path) -> None:
         save_checkpoint(path, {
             "arch": mcfg["arch"], "num_classes": num_classes, "class_names": class_names,
-            "input_size": list(size), "model": model.state_dict(), "config": config,
+            "input_size": list(size), "model": ema.state_dict() if ema.enabled else model.state_dict(),
+            "model_train": model.state_dict() if ema.enabled else None, "config": config,
             "config_hash": config_hash(config), "metrics": metrics, "iteration": it,
             "optimizer": opt.state_dict(), "scheduler": sched.state_dict(), "rng": _rng_state(device),
             "class_weights": [float(v) for v in class_weights], "best_metric": best, "best_iteration": best_it,
@@ -295,6 +341,7 @@ def train(config: dict, out_dir: str | Path, resume: str | Path | None = None,
         opt.step()
         sched.step()
         done = it + 1
+        ema.update(done)
         elapsed += time.perf_counter() - t0
         lval = float(loss.detach())
         if not math.isfinite(lval):
@@ -311,8 +358,8 @@ def train(config: dict, out_dir: str | Path, resume: str | Path | None = None,
         do_val = val_source is not None and (done % int(tcfg["val_every"]) == 0 or done == iterations)
         do_ckpt = done % int(tcfg["checkpoint_every"]) == 0 or done in (iterations, stop) or do_val
         if main and do_val:
-            last_metrics = validate(model, val_source, size, num_classes, device, int(dcfg.get("val_limit") or 0),
-                                    class_names)
+            last_metrics = validate(ema.model() if ema.enabled else model, val_source, size, num_classes, device,
+                                    int(dcfg.get("val_limit") or 0), class_names)
             log({"kind": "val", "iteration": done, **{k: v for k, v in last_metrics.items()}})
             if last_metrics.get(metric_key, -1) > best:
                 best, best_it = last_metrics[metric_key], done
