@@ -136,6 +136,11 @@ def main() -> int:
             for row in ev["place"]["budgets"]:
                 print(f"    {row['budget']:>4g}% n={row['count']:>5.1f}  " + "  ".join(
                     f"{m} {row['modes'][m]['top1']:.2f}/{row['modes'][m]['top5']:.2f}" for m in modes))
+            print("  place, top-1 difference to base with 95 % paired-bootstrap interval (worse only when all of it < 0)")
+            for row in ev["place"]["budgets"]:
+                print(f"    {row['budget']:>4g}%  " + "  ".join(
+                    f"{m} {d['top1']['delta']:+.2f} [{d['top1']['lo']:+.2f}, {d['top1']['hi']:+.2f}]"
+                    + (" WORSE" if d['top1']['hi'] < 0 else "") for m, d in row.get("vs_base", {}).items()))
         for b in budgets:
             sets = ev["sets"][f"{b:g}"]
             same = {m: len(set(sets[m]) & set(sets["base"])) for m in modes if m != "base"}

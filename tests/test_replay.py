@@ -118,6 +118,22 @@ def test_retrieval_accuracy_uses_the_bracketing_keyframes():
     assert acc == {"top1": pytest.approx(1 / 3), "top2": pytest.approx(2 / 3)}
 
 
+def test_paired_difference_interval_separates_a_real_gap_from_luck():
+    from edge.evaluation.place import paired_difference
+    rng = np.random.default_rng(1)
+    base = rng.random(200) < 0.5
+    same = paired_difference(base, base)
+    assert same["delta"] == 0.0 and same["lo"] == 0.0 and same["hi"] == 0.0
+    noisy = base.copy()
+    flip = rng.choice(200, 6, replace=False)  # 3 % of queries change either way
+    noisy[flip] = ~noisy[flip]
+    d = paired_difference(noisy, base)
+    assert d["lo"] < 0 < d["hi"]  # a few flips either way is not a difference
+    worse = base & (rng.random(200) < 0.6)  # loses ~40 % of the hits
+    d = paired_difference(worse, base)
+    assert d["hi"] < 0 and d["lo"] <= d["delta"] <= d["hi"]
+
+
 def test_orb_vocabulary_recognises_places():
     places = [texture(s, w=400, h=300)[:, :400] for s in (21, 22, 23, 24)]
     vocab = OrbVocabulary(words=64, features=300, width=400).build(places)

@@ -19,7 +19,7 @@ from dataclasses import replace
 import numpy as np
 
 from edge.evaluation.ocr import read_words, text_metrics
-from edge.evaluation.place import OrbVocabulary, retrieval_accuracy
+from edge.evaluation.place import OrbVocabulary, paired_difference, retrieval_hits
 from edge.keyframes import KeyframeSelector, SelectorConfig
 
 __all__ = ["ScriptedTrigger", "run_budgets", "evaluate_recording"]
@@ -156,11 +156,19 @@ def evaluate_recording(frames, config: SelectorConfig, segmenter, modes=("base",
         qv = np.stack([vocab.transform(q[2]) for q in queries])
         rows = []
         for b in budgets:
-            row = {"budget": b, "count": count(b), "phases": len(all_sets[_key(b)]), "modes": {}}
+            row = {"budget": b, "count": count(b), "phases": len(all_sets[_key(b)]), "modes": {}, "vs_base": {}}
+            per_query = {}  # mode -> k -> per-query hit rate over the phases
             for m in modes:
-                row["modes"][m] = _mean_dicts([
-                    retrieval_accuracy(qids, qv, ph[m], np.stack([vecs[i] for i in ph[m]]))
-                    for ph in all_sets[_key(b)]])
+                hits = [retrieval_hits(qids, qv, ph[m], np.stack([vecs[i] for i in ph[m]]))
+                        for ph in all_sets[_key(b)]]
+                per_query[m] = {k: np.mean([h[k] for h in hits], axis=0) for k in (1, 5)}
+                row["modes"][m] = {f"top{k}": float(v.mean()) for k, v in per_query[m].items()}
+            if "base" in per_query:
+                # the paper's claim is "not worse than the base": paired over the same queries
+                for m in modes:
+                    if m != "base":
+                        row["vs_base"][m] = {f"top{k}": paired_difference(per_query[m][k], per_query["base"][k])
+                                             for k in (1, 5)}
             rows.append(row)
         out["place"] = {"modes": list(modes), "budgets": rows, "queries": len(queries), "vocabulary_words": vocab.k}
     return out

@@ -74,23 +74,44 @@ class OrbVocabulary:
         return v / n if n > 0 else v
 
 
-def retrieval_accuracy(query_frames: list[int], query_vecs: np.ndarray, db_frames: list[int],
-                       db_vecs: np.ndarray, ks=(1, 5)) -> dict:
-    """Top-k accuracy: a query is recognised when one of its k best matches is a keyframe bracketing
-    it in time (the last keyframe at or before it, or the first after it): the keyframes that
-    cover the place the query was taken at. Without ground-truth poses, time is the place label.
+def retrieval_hits(query_frames: list[int], query_vecs: np.ndarray, db_frames: list[int],
+                   db_vecs: np.ndarray, ks=(1, 5)) -> dict[int, np.ndarray]:
+    """Per query, whether it was recognised within its top k (bool array per k).
+
+    A query is recognised when one of its k best matches is a keyframe bracketing it in time (the
+    last keyframe at or before it, or the first after it): the keyframes that cover the place the
+    query was taken at. Without ground-truth poses, time is the place label.
     """
     db_frames = np.asarray(db_frames)
     order = np.argsort(db_frames)
     db_frames, db_vecs = db_frames[order], np.asarray(db_vecs)[order]
     sims = np.asarray(query_vecs) @ db_vecs.T
-    hits = {k: 0 for k in ks}
+    hits = {k: np.zeros(len(query_frames), bool) for k in ks}
     for qi, qf in enumerate(query_frames):
         pos = int(np.searchsorted(db_frames, qf))
         good = {p for p in (pos - 1, pos) if 0 <= p < len(db_frames)}
         ranked = np.argsort(-sims[qi], kind="stable")
         for k in ks:
-            if good & set(ranked[:k].tolist()):
-                hits[k] += 1
-    n = max(1, len(query_frames))
-    return {f"top{k}": hits[k] / n for k in ks}
+            hits[k][qi] = bool(good & set(ranked[:k].tolist()))
+    return hits
+
+
+def retrieval_accuracy(query_frames: list[int], query_vecs: np.ndarray, db_frames: list[int],
+                       db_vecs: np.ndarray, ks=(1, 5)) -> dict:
+    """Top-k accuracy (fraction of queries recognised, see :func:`retrieval_hits`)."""
+    hits = retrieval_hits(query_frames, query_vecs, db_frames, db_vecs, ks)
+    return {f"top{k}": float(h.mean()) if len(h) else 0.0 for k, h in hits.items()}
+
+
+def paired_difference(a: np.ndarray, b: np.ndarray, boot: int = 4000, seed: int = 0) -> dict:
+    """Mean of a − b over paired items (the same queries) with a 95 % bootstrap interval.
+
+    With ~100 queries one query is 1 point of accuracy: the interval says whether a gap between
+    two keyframe sets is more than the luck of which queries happen to match."""
+    d = np.asarray(a, np.float64) - np.asarray(b, np.float64)
+    if d.size == 0:
+        return {"delta": 0.0, "lo": 0.0, "hi": 0.0}
+    rng = np.random.default_rng(seed)
+    means = d[rng.integers(0, d.size, (boot, d.size))].mean(axis=1)
+    lo, hi = np.percentile(means, [2.5, 97.5])
+    return {"delta": float(d.mean()), "lo": float(lo), "hi": float(hi)}

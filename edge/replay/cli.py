@@ -227,6 +227,11 @@ def _print_eval(ev: dict) -> None:
         for row in ev["place"]["budgets"]:
             print(f"  {row['budget']:>5g}% {row['count']:>5.1f}  " + "  ".join(
                 f"{row['modes'][m]['top1']:.2f}/{row['modes'][m]['top5']:.2f}" for m in modes))
+        print("place top-1 vs base (95 % paired-bootstrap interval):")
+        for row in ev["place"]["budgets"]:
+            print(f"  {row['budget']:>5g}%  " + "  ".join(
+                f"{m} {d['top1']['delta']:+.2f} [{d['top1']['lo']:+.2f}, {d['top1']['hi']:+.2f}]"
+                + (" worse" if d["top1"]["hi"] < 0 else "") for m, d in row.get("vs_base", {}).items()))
 
 
 if __name__ == "__main__":
