@@ -7,7 +7,12 @@ figures are CPU ms per frame, amortised over all frames (the model runs on ≈ 1
 
     python bench/keyframes.py [--model M.onnx] [--video V] [--threads 2] [--repeat 2]
 
-Without --model it uses models/*/model.int8.onnx, else models/*/model.onnx, else says so.
+Without --model it uses build/selection/model.int8.onnx, else models/*/model.int8.onnx, else says how
+to make one. The selection model the docs recommend (docs/keyframes.md, "Cost") is the shipped
+checkpoint exported as INT8 at 256×128 with a dynamic batch:
+
+    edge-export models/mininet-text/mininet-text.pt -o build/selection --input-size 256x128 \
+        --batch dynamic --int8 --calib edge/samples/text_sign.mp4
 """
 
 from __future__ import annotations
@@ -32,7 +37,7 @@ TARGET_MS = 3.0
 
 
 def find_model() -> str | None:
-    for pattern in ("models/*/model.int8.onnx", "models/*/*/model.int8.onnx", "models/*/model.onnx",
+    for pattern in ("build/selection/model.int8.onnx", "models/*/model.int8.onnx", "models/*/*/model.int8.onnx", "models/*/model.onnx",
                     "models/*/*/model.onnx"):
         hits = sorted(glob.glob(str(REPO / pattern)))
         if hits:
@@ -54,7 +59,8 @@ def main() -> int:
 
     model = args.model or find_model()
     if model is None:
-        print("no model given and none under models/: pass --model M.onnx", file=sys.stderr)
+        print("no model given and none in build/selection/ or models/: pass --model M.onnx (see this "
+              "script's docstring for the export command)", file=sys.stderr)
         return 2
     cap = cv2.VideoCapture(args.video)
     if not cap.isOpened():

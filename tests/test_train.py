@@ -223,4 +223,4 @@ def test_soft_iou_loss_tracks_overlap_and_ignores_ignored_pixels():
     assert torch.allclose(segmentation_loss(logits, y, cw, 255, 0.0), F.cross_entropy(logits, y, weight=cw, ignore_index=255))
     soft_iou_loss(logits, y, 255).backward()
     assert logits.grad is not None and float(logits.grad.abs().sum()) > 0
-    assert float(segmentation_loss(logits, torch.full_like(y, 255), cw, 255, 1.0)) == 0.0
+    assert float(segmentation_loss(logits, torch.full_like(y, 255), cw, 255, 1.0).detach()) == 0.0
