@@ -18,6 +18,16 @@ def _size(text: str) -> tuple[int, int]:
         raise argparse.ArgumentTypeError(f"expected WxH like 512x256, got {text!r}") from None
 
 
+def _count(text: str) -> int:
+    try:
+        n = int(text)
+    except ValueError:
+        n = -1
+    if n < 0:
+        raise argparse.ArgumentTypeError(f"expected a count >= 0, got {text!r}")
+    return n
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="edge-export", description=(
         "Export a MiniNet Edge checkpoint to ONNX (model.onnx), optionally INT8 (model.int8.onnx), "
@@ -26,7 +36,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-o", "--outdir", type=Path, required=True, help="output folder")
     p.add_argument("--int8", action="store_true", help="also write a statically quantized model.int8.onnx")
     p.add_argument("--calib", type=Path, help="calibration images: a folder of images or a video file")
-    p.add_argument("--calib-count", type=int, default=64, help="calibration images/frames (default 64)")
+    p.add_argument("--calib-count", type=int, default=200,
+                   help="calibration images/frames, spread over the source (default 200)")
+    p.add_argument("--calib-method", choices=["minmax", "percentile", "entropy"],
+                   help="activation range calibration (default: the preset's, minmax)")
+    p.add_argument("--calib-percentile", type=float,
+                   help="with --calib-method percentile: share of values kept inside the range (default 99.99)")
     p.add_argument("--preset", default="avx2", help="quantization preset (quantize.presets; default avx2)")
     p.add_argument("--max-iou-drop", type=float, default=1.0,
                    help="accuracy gate: largest allowed FP32->INT8 text IoU drop in points (default 1.0)")
@@ -35,6 +50,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--val", type=Path, help="ICDAR-2015-layout folder (images/, gt/) for the accuracy gate")
     p.add_argument("--val-ids", default="201-250", help="image ids of --val to use (default 201-250, held out)")
     p.add_argument("--exclude-nodes", default="", help="comma-separated node names to keep FP32 in INT8")
+    p.add_argument("--auto-exclude", type=_count, default=4, metavar="N",
+                   help="while the accuracy gate fails, keep up to N more nodes FP32, worst per-layer "
+                        "quantization error first, re-checking the gate each time (default 4; 0: off)")
+    p.add_argument("--approx-selu", action="store_true",
+                   help="INT8 only: replace each SELU (FP32 between Q/DQ) by a per-node fitted LeakyRelu that ORT "
+                        "runs as one uint8 lookup (faster; an approximation, checked by the accuracy gate)")
     p.add_argument("--no-rewrites", action="store_true", help="ship the raw export (no graph rewrites)")
     p.add_argument("--latency-runs", type=int, default=30, help="runs per model for the quick latency (default 30)")
     return p
@@ -59,7 +80,8 @@ def main(argv: list[str] | None = None) -> int:
         checkpoint=args.checkpoint, outdir=args.outdir, int8=args.int8, calib=args.calib,
         calib_count=args.calib_count, preset=args.preset, max_iou_drop=args.max_iou_drop, batch=args.batch,
         input_size=args.input_size, val=args.val, val_ids=args.val_ids, latency_runs=args.latency_runs,
-        exclude_nodes=[n for n in args.exclude_nodes.split(",") if n.strip()],
+        exclude_nodes=[n.strip() for n in args.exclude_nodes.split(",") if n.strip()],
+        auto_exclude=args.auto_exclude, approx_selu=args.approx_selu, calib_method=args.calib_method, calib_percentile=args.calib_percentile,
         rewrites=[] if args.no_rewrites else None, int8_rewrites=[] if args.no_rewrites else None,
         log=lambda msg: print(f"edge-export: {msg}", flush=True),
     )

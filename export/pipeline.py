@@ -54,7 +54,7 @@ class ExportOptions:
     outdir: Path
     int8: bool = False
     calib: Path | None = None
-    calib_count: int = 64
+    calib_count: int = 200
     preset: str = "avx2"
     max_iou_drop: float = 1.0
     batch: str = "1"                    # "1", "4", ... or "dynamic"
@@ -64,6 +64,10 @@ class ExportOptions:
     parity_images: int = 8
     latency_runs: int = 30
     exclude_nodes: list[str] = field(default_factory=list)
+    auto_exclude: int = 4               # at most this many more nodes kept FP32 while the gate fails
+    calib_method: str | None = None     # None: the preset's
+    calib_percentile: float | None = None
+    approx_selu: bool = False           # INT8 only: SELU islands -> fitted QLinearLeakyRelu tables
     rewrites: list[str] | None = None   # None: FP32_REWRITES
     int8_rewrites: list[str] | None = None
     log: Any = print
@@ -237,6 +241,12 @@ def _op_counts(model: onnx.ModelProto) -> dict[str, int]:
 
 def _int8_stage(opts, meta, model, raw, x_check, raw_ref, input_size, batch, feed, report, failures,
                 latency_models, log) -> None:
+    """Quantize, then check the accuracy gate; while it fails and ``--auto-exclude`` allows, keep
+    the next quantized node in FP32, ranked by measured sensitivity (quantize.sensitivity: logits
+    SQNR gained with that node alone in FP32, on calibration images), and check again.
+    Calibration runs once (its tensor ranges are cached); the best attempt is shipped."""
+    import shutil
+
     from export.timing import make_session
     from quantize.calibration import load_calibration_images
     from quantize.coverage import int8_coverage
@@ -248,33 +258,100 @@ def _int8_stage(opts, meta, model, raw, x_check, raw_ref, input_size, batch, fee
     calib = load_calibration_images(opts.calib, opts.calib_count, input_size, exclude=_held_out_names(opts))
     if batch > 1:
         calib = [np.repeat(x, batch, axis=0) for x in calib]
-    log(f"int8: calibrating on {len(calib)} inputs from {opts.calib} with preset {preset.name}")
+    method = opts.calib_method or preset.calibration_method
+    log(f"int8: calibrating on {len(calib)} inputs from {opts.calib} with preset {preset.name}, {method}"
+        + (f" {opts.calib_percentile if opts.calib_percentile is not None else preset.calibration_percentile}"
+           if method == "percentile" else ""))
     names = INT8_REWRITES if opts.int8_rewrites is None else opts.int8_rewrites
     src_model, rw = _rewrite_checked(raw, names, x_check, raw_ref)
     report["rewrites_int8_source"] = rw
     int8_path = opts.outdir / "model.int8.onnx"
+    fp32_path = opts.outdir / "model.onnx"
+    excluded = list(opts.exclude_nodes)
+    attempts: list[dict] = []
+    fp32_acc: dict | None = None
+    sensitivity: dict | None = None     # measured once, when the gate first fails
+    ranked: list[dict] = []
     with tempfile.TemporaryDirectory(prefix="edge-export-") as td:
-        src = save_model(src_model, Path(td) / "int8-source.onnx")
-        pre = Path(td) / "int8-source.pre.onnx"
-        tmp_out = Path(td) / "model.int8.onnx"
-        qinfo = quantize_model(src, tmp_out, calib, preset, nodes_to_exclude=opts.exclude_nodes, preprocessed=pre)
-        q = onnx.load(str(tmp_out))
-        set_metadata(q, build_metadata(meta, input_size, "int8") | {"quantization_preset": preset.name})
-        onnx.checker.check_model(q)
-        save_model(q, int8_path)
-        report["int8"] = {"path": str(int8_path), "size_mb": _file_mb(int8_path), **qinfo}
-        log(f"wrote {int8_path} ({report['int8']['size_mb']} MB)")
-        # Per-layer error on a few real inputs (augmented models output every tensor: memory).
-        try:
-            report["layer_error"] = layer_errors(pre, int8_path, calib[: min(4, len(calib))])
-        except Exception as e:  # debugging aid: never fails the export
-            report["layer_error"] = {"error": f"{type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}"}
+        td = Path(td)
+        src = save_model(src_model, td / "int8-source.onnx")
+        pre, cache = td / "int8-source.pre.onnx", td / "calibration-ranges.json"
+        while True:
+            k = len(attempts)
+            out_k = td / f"model.int8.{k}.onnx"
+            qinfo = quantize_model(src, out_k, calib, preset, nodes_to_exclude=excluded, preprocessed=pre,
+                                   calibration_method=opts.calib_method, percentile=opts.calib_percentile,
+                                   calibration_cache=cache)
+            if opts.approx_selu:
+                from quantize.selu_approx import approximate_selu
+                qinfo["selu_approximation"] = approximate_selu(out_k, out_k, calib)
+            q = onnx.load(str(out_k))
+            extra_meta = {"quantization_preset": preset.name}
+            if opts.approx_selu:
+                extra_meta["selu_approximation"] = "leakyrelu-fitted"
+            set_metadata(q, build_metadata(meta, input_size, "int8") | extra_meta)
+            onnx.checker.check_model(q)
+            save_model(q, out_k)
+            # Per-layer error on a few real inputs (augmented models output every tensor: memory).
+            try:
+                le = layer_errors(pre, out_k, calib[: min(4, len(calib))],
+                                  quantized_op_types=qinfo["op_types_quantized"], excluded=excluded)
+            except Exception as e:  # debugging aid: never fails the export
+                le = {"error": f"{type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}"}
+            acc = None
+            if opts.val is not None:
+                if fp32_acc is None:
+                    fp32_acc = _evaluate(opts, fp32_path, batch, td, "fp32")
+                acc = _evaluate(opts, out_k, batch, td, "int8")
+            drop = round(fp32_acc["iou"] - acc["iou"], 3) if acc else None
+            att = {"excluded": list(excluded), "int8_iou": acc["iou"] if acc else None, "text_iou_drop_points": drop,
+                   "passed": None if acc is None else drop <= opts.max_iou_drop, "path": out_k, "qinfo": qinfo,
+                   "layer_error": le, "accuracy": acc}
+            attempts.append(att)
+            if acc is not None:
+                log(f"int8 attempt {k + 1}: {len(excluded)} node(s) kept FP32"
+                    f"{' (' + ', '.join(excluded) + ')' if excluded else ''}: text IoU {acc['iou']:.2f} % "
+                    f"(drop {drop:.2f} points)")
+            added = len(excluded) - len(opts.exclude_nodes)
+            if acc is None or att["passed"] or added >= opts.auto_exclude:
+                break
+            if sensitivity is None:
+                from quantize.sensitivity import node_sensitivity
+                log("int8: accuracy gate fails; measuring which quantized node costs the logits most "
+                    "(each kept FP32 alone, on calibration images)")
+                step = max(1, len(calib) // 4)
+                sensitivity = node_sensitivity(pre, out_k, calib[::step][:4], qinfo["op_types_quantized"],
+                                               excluded=excluded)
+                ranked = [r for r in sensitivity["ranking"] if r["gain_db"] > 0]
+            pick = next((r for r in ranked if r["node"] not in excluded), None)
+            if pick is None:
+                break
+            att["next"] = pick
+            log(f"int8: keeping {pick['node']} ({pick['op_type']}) FP32: INT8 logits SQNR "
+                f"{sensitivity['baseline_sqnr_db']} -> {pick['sqnr_db']} dB with it in FP32 alone")
+            excluded.append(pick["node"])
+        # Ship the first passing attempt, else the one with the smallest drop (fewest exclusions on ties).
+        best = next((a for a in attempts if a["passed"]), None) or min(
+            attempts, key=lambda a: (a["text_iou_drop_points"] if a["text_iou_drop_points"] is not None else 0.0,
+                                     len(a["excluded"])))
+        shutil.copyfile(best["path"], td / "chosen.onnx")
+        save_model(onnx.load(str(td / "chosen.onnx")), int8_path)
+    report["int8"] = {"path": str(int8_path), "size_mb": _file_mb(int8_path), **best["qinfo"]}
+    if opts.val is not None and (opts.auto_exclude or len(attempts) > 1):
+        report["int8"]["auto_exclude"] = {
+            "max_nodes": opts.auto_exclude, "chosen_attempt": attempts.index(best) + 1,
+            **({"sensitivity": {"baseline_sqnr_db": sensitivity["baseline_sqnr_db"], "images": sensitivity["images"],
+                                "top": sensitivity["ranking"][:8]}} if sensitivity else {}),
+            "attempts": [{"excluded": a["excluded"], "int8_iou": a["int8_iou"],
+                          "text_iou_drop_points": a["text_iou_drop_points"], "passed": a["passed"],
+                          **({"then_excluded": a["next"]} if "next" in a else {})} for a in attempts]}
+    report["layer_error"] = best["layer_error"]
+    log(f"wrote {int8_path} ({report['int8']['size_mb']} MB)")
     report["coverage"] = int8_coverage(int8_path)
     cov = report["coverage"]
     log(f"int8 coverage after ORT optimisation: {cov['int8_nodes']} nodes INT8, {cov['fp32_nodes']} FP32 "
         f"({', '.join(f'{k} {v}' for k, v in cov['fp32_by_op'].items())}), {cov['qdq_conversion_nodes']} Q/DQ")
-    par = compare_logits(onnx_logits(make_session(opts.outdir / "model.onnx"), feed),
-                         onnx_logits(make_session(int8_path), feed))
+    par = compare_logits(onnx_logits(make_session(fp32_path), feed), onnx_logits(make_session(int8_path), feed))
     report["parity_int8_vs_fp32"] = par
     log(f"int8 vs fp32 on {par['images']} images: argmax agreement {par['argmax_agreement_pct']:.2f} %, "
         f"label mIoU {par['label_miou_pct']:.2f} %")
@@ -285,23 +362,28 @@ def _int8_stage(opts, meta, model, raw, x_check, raw_ref, input_size, batch, fee
         report["accuracy"] = {"skipped": "no --val folder given: the INT8 accuracy gate did not run"}
         log("warning: no --val folder given: the INT8 accuracy gate did not run")
         return
-    from mininet.data.icdar2015 import parse_id_ranges
-    from mininet.evaluation import evaluate_folder
-    ids = parse_id_ranges(opts.val_ids)
-    log(f"accuracy: FP32 vs INT8 on {opts.val} (images {opts.val_ids or 'all'})")
-    res = {}
-    with tempfile.TemporaryDirectory(prefix="edge-eval-") as td:
-        for label, path in (("fp32", opts.outdir / "model.onnx"), ("int8", int8_path)):
-            if batch > 1:  # the evaluator feeds one image at a time
-                path = save_model(_batch_one(onnx.load(str(path))), Path(td) / f"{label}.onnx")
-            r = evaluate_folder(str(path), opts.val, ids=ids, threads=2)
-            res[label] = {k: r[k] for k in ("iou", "precision", "recall", "images")}
-    drop = round(res["fp32"]["iou"] - res["int8"]["iou"], 3)
+    res = {"fp32": fp32_acc, "int8": best["accuracy"]}
+    drop = best["text_iou_drop_points"]
     acc = {"folder": str(opts.val), "ids": opts.val_ids, **res, "text_iou_drop_points": drop,
            "max_iou_drop": opts.max_iou_drop, "passed": drop <= opts.max_iou_drop}
     report["accuracy"] = acc
     log(f"accuracy: text IoU fp32 {res['fp32']['iou']:.2f} %, int8 {res['int8']['iou']:.2f} % "
         f"(drop {drop:.2f} points, limit {opts.max_iou_drop})")
     if not acc["passed"]:
+        hint = (f"--auto-exclude {opts.auto_exclude} kept {len(best['excluded']) - len(opts.exclude_nodes)} node(s) FP32; "
+                "try a larger --auto-exclude, more --calib-count or --calib-method percentile"
+                if opts.auto_exclude else "try --auto-exclude 4, or see layer_error in export-report.md for nodes to exclude")
         failures.append((f"accuracy gate failed: INT8 text IoU drops {drop:.2f} points > --max-iou-drop "
-                         f"{opts.max_iou_drop} (see layer_error in export-report.md for nodes to exclude)", 3))
+                         f"{opts.max_iou_drop} ({hint})", 3))
+
+
+def _evaluate(opts, path: Path, batch: int, td: Path, label: str) -> dict:
+    """Text IoU / precision / recall of one model on the validation images (batch-1 copy for the
+    evaluator when the export has a static batch > 1)."""
+    from mininet.data.icdar2015 import parse_id_ranges
+    from mininet.evaluation import evaluate_folder
+
+    if batch > 1:  # the evaluator feeds one image at a time
+        path = save_model(_batch_one(onnx.load(str(path))), td / f"{label}.batch1.onnx")
+    r = evaluate_folder(str(path), opts.val, ids=parse_id_ranges(opts.val_ids), threads=2)
+    return {k: r[k] for k in ("iou", "precision", "recall", "images")}

@@ -55,8 +55,33 @@ def to_markdown(r: dict) -> str:
         out += ["## INT8", "",
                 f"Preset **{pr['name']}** ({pr['description']}): activations {pr['activation_type']}, weights "
                 f"{pr['weight_type']}, per-channel {pr['per_channel']}, reduce_range {pr['reduce_range']}, "
-                f"calibration {pr['calibration_method']} on {q['calibration_images']} images; op types quantized "
+                f"calibration {q.get('calibration_method', pr['calibration_method'])}"
+                f"{' ' + str(q['calibration_percentile']) if 'calibration_percentile' in q else ''} on "
+                f"{q['calibration_images']} images; op types quantized "
                 f"{q['op_types_quantized']}; excluded nodes {q['nodes_excluded'] or 'none'}.", ""]
+        sa = q.get("selu_approximation")
+        if sa:
+            out += [f"SELU approximation (`--approx-selu`): {sa['nodes']} SELU islands (DQ → Selu → Q) rewritten to "
+                    "DQ(scale·γ) → LeakyRelu(s) → Q, which ORT fuses into QLinearLeakyRelu (one uint8 table); s "
+                    f"fitted per node on the calibration images. Output-code RMS error vs the exact SELU: mean "
+                    f"{sa.get('mean_rms_code_error')}, worst {sa.get('max_rms_code_error')} codes. This is an "
+                    "approximation of the trained network: the accuracy gate below is what accepts it.", ""]
+        ae = q.get("auto_exclude")
+        if ae:
+            out += [f"Automatic exclusion (`--auto-exclude {ae['max_nodes']}`): while the accuracy gate failed, the "
+                    "quantized node whose FP32 form alone raised the INT8 logits' SQNR (vs FP32, on calibration "
+                    "images) most was kept FP32, and the model re-quantized and re-checked. Attempt "
+                    f"{ae['chosen_attempt']} is shipped.", "",
+                    _row("attempt", "nodes kept FP32", "INT8 text IoU %", "drop (points)", "gate", "then kept FP32 (why)"),
+                    _row(*["---"] * 6)]
+            base = ae.get("sensitivity", {}).get("baseline_sqnr_db")
+            for i, a in enumerate(ae["attempts"], 1):
+                nxt = a.get("then_excluded")
+                why = (f"{nxt['node']} ({nxt['op_type']}): logits SQNR {base} → {nxt['sqnr_db']} dB alone in FP32"
+                       if nxt else "")
+                out.append(_row(i, ", ".join(a["excluded"]) or "none", a["int8_iou"], a["text_iou_drop_points"],
+                                "pass" if a["passed"] else "FAIL", why))
+            out.append("")
         if "rewrites_int8_source" in r:
             rs = r["rewrites_int8_source"]
             out += [f"INT8 source graph rewrites {rs['passes']}: sites {rs['sites']}, max |Δ| vs raw "

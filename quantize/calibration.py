@@ -101,21 +101,26 @@ def load_calibration_images(source: str | Path, count: int, input_size: tuple[in
 
 
 class ArrayReader(CalibrationDataReader):
-    """onnxruntime ``CalibrationDataReader`` over a list of inputs; ``rewind`` for another pass."""
+    """onnxruntime ``CalibrationDataReader`` over a list of inputs; ``rewind`` for another pass,
+    ``set_range`` for quantize_static's strided calibration (a window of the inputs)."""
 
     def __init__(self, inputs: list[np.ndarray], input_name: str = "input"):
         self.inputs = inputs
         self.input_name = input_name
         self._i = 0
+        self._end = len(inputs)
 
     def get_next(self):
-        if self._i >= len(self.inputs):
+        if self._i >= self._end:
             return None
         self._i += 1
         return {self.input_name: self.inputs[self._i - 1]}
 
     def rewind(self) -> None:
-        self._i = 0
+        self._i, self._end = 0, len(self.inputs)
+
+    def set_range(self, start_index: int, end_index: int) -> None:
+        self._i, self._end = max(0, int(start_index)), min(len(self.inputs), int(end_index))
 
     def __len__(self) -> int:
         return len(self.inputs)

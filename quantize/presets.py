@@ -28,6 +28,7 @@ class QuantPreset:
     per_channel: bool = True
     reduce_range: bool = False
     calibration_method: str = "minmax"  # "minmax" | "percentile" | "entropy"
+    calibration_percentile: float = 99.99  # used by "percentile" (two-sided: half the rest cut each side)
     # Op types left in FP32 by the quantizer (no fused INT8 kernel on the CPU EP; a QDQ pair
     # around them only adds work).
     op_types_to_exclude: tuple[str, ...] = ("ConvTranspose", "Selu")

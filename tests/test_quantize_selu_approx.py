@@ -1,0 +1,85 @@
+"""--approx-selu: DQ -> Selu -> Q becomes DQ(scale*gamma) -> LeakyRelu(fitted) -> Q, which ORT
+fuses into one QLinearLeakyRelu; exact for x > 0, a fitted line floored by the Q range below."""
+
+from __future__ import annotations
+
+import collections
+
+import numpy as np
+import onnx
+import pytest
+from onnx import TensorProto, helper, numpy_helper
+
+from export.timing import make_session
+from quantize.selu_approx import SELU_ALPHA, SELU_GAMMA, approximate_selu, fit_slope, selu_sites
+
+
+def _island_model(path, in_scale=0.03, in_zero=170, out_scale=0.02, out_zero=85):
+    """input (float) -> Q -> DQ -> Selu -> Q -> DQ -> output: one SELU island as the quantizer writes it
+    (output range [-1.70, 3.4]: a calibrated SELU output's minimum lies above -1.758)."""
+    inits = [numpy_helper.from_array(np.array(v, dtype=dt), n) for n, v, dt in (
+        ("s_in", in_scale, np.float32), ("z_in", in_zero, np.uint8),
+        ("s_out", out_scale, np.float32), ("z_out", out_zero, np.uint8))]
+    nodes = [helper.make_node("QuantizeLinear", ["input", "s_in", "z_in"], ["xq"], name="q_in"),
+             helper.make_node("DequantizeLinear", ["xq", "s_in", "z_in"], ["x"], name="dq_in"),
+             helper.make_node("Selu", ["x"], ["y"], name="selu"),
+             helper.make_node("QuantizeLinear", ["y", "s_out", "z_out"], ["yq"], name="q_out"),
+             helper.make_node("DequantizeLinear", ["yq", "s_out", "z_out"], ["output"], name="dq_out")]
+    g = helper.make_graph(nodes, "island", [helper.make_tensor_value_info("input", TensorProto.FLOAT, [1, 4, 8, 8])],
+                          [helper.make_tensor_value_info("output", TensorProto.FLOAT, [1, 4, 8, 8])], inits)
+    m = helper.make_model(g, opset_imports=[helper.make_opsetid("", 18)])
+    m.ir_version = 10
+    onnx.save(m, str(path))
+    return path
+
+
+def test_fitted_slope_beats_the_derivative_at_zero_and_keeps_the_positive_side_exact():
+    site = {"in_scale": 0.03, "in_zero": 170, "out_scale": 0.02, "out_zero": 85, "dtype": np.uint8,
+            "alpha": SELU_ALPHA, "gamma": SELU_GAMMA}
+    slope, err, err_alpha = fit_slope(site)
+    assert 0 < slope < SELU_ALPHA and err < err_alpha
+    # weights only on the positive codes: any slope is exact there
+    w = np.zeros(256)
+    w[171:] = 1
+    assert fit_slope(site, w)[1] == 0.0
+
+
+def test_island_becomes_one_fused_lookup_close_to_selu(tmp_path):
+    src = _island_model(tmp_path / "island.onnx")
+    rng = np.random.default_rng(0)
+    inputs = [(rng.standard_normal((1, 4, 8, 8)) * 1.5).astype(np.float32) for _ in range(4)]
+    assert len(selu_sites(onnx.load(str(src)))) == 1
+    info = approximate_selu(src, tmp_path / "leaky.onnx", inputs)
+    assert info["nodes"] == 1 and 0 < info["sites"][0]["slope_over_alpha"] < 1
+    m = onnx.load(str(tmp_path / "leaky.onnx"))
+    ops = collections.Counter(n.op_type for n in m.graph.node)
+    assert ops["Selu"] == 0 and ops["LeakyRelu"] == 1
+    # ORT fuses the DQ -> LeakyRelu -> Q group into its uint8 table kernel
+    opt = tmp_path / "opt.onnx"
+    make_session(tmp_path / "leaky.onnx", optimized_path=str(opt))
+    fused = collections.Counter(n.op_type for n in onnx.load(str(opt)).graph.node)
+    assert fused["QLinearLeakyRelu"] == 1 and fused["LeakyRelu"] == 0
+    x = np.linspace(-6, 4, 256, dtype=np.float32).reshape(1, 4, 8, 8)
+    exact = make_session(src).run(None, {"input": x})[0]
+    approx = make_session(tmp_path / "leaky.onnx").run(None, {"input": x})[0]
+    xq = np.clip(np.rint(x / 0.03) + 170, 0, 255)
+    pos = xq > 170
+    np.testing.assert_array_equal(approx[pos], exact[pos])  # x > 0: bit-exact codes
+    assert approx.min() == pytest.approx(-1.70) == exact.min()  # floored by the output range like SELU
+    # the worst gap of the two-segment stand-in (near the knee, x ~ -1.6: SELU -1.42, floor -1.70)
+    assert np.abs(approx - exact).max() <= 0.3
+    # on inputs distributed like the calibration ones the mean gap is ~3 codes (0.02 each); the
+    # slope of SELU at 0- (s = alpha) would give ~0.13
+    xs = (rng.standard_normal((1, 4, 8, 8)) * 1.5).astype(np.float32)
+    gap = make_session(tmp_path / "leaky.onnx").run(None, {"input": xs})[0] - make_session(src).run(None, {"input": xs})[0]
+    assert np.abs(gap).mean() <= 0.08
+
+
+def test_model_without_islands_is_left_alone(tmp_path):
+    g = helper.make_graph([helper.make_node("Selu", ["input"], ["output"], name="selu")], "plain",
+                          [helper.make_tensor_value_info("input", TensorProto.FLOAT, [1, 2])],
+                          [helper.make_tensor_value_info("output", TensorProto.FLOAT, [1, 2])])
+    m = helper.make_model(g, opset_imports=[helper.make_opsetid("", 18)])
+    onnx.save(m, str(tmp_path / "p.onnx"))
+    assert approximate_selu(tmp_path / "p.onnx", tmp_path / "o.onnx", [np.zeros((1, 2), np.float32)])["nodes"] == 0
+    assert [n.op_type for n in onnx.load(str(tmp_path / "o.onnx")).graph.node] == ["Selu"]
