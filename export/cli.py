@@ -18,16 +18,6 @@ def _size(text: str) -> tuple[int, int]:
         raise argparse.ArgumentTypeError(f"expected WxH like 512x256, got {text!r}") from None
 
 
-def _count(text: str) -> int:
-    try:
-        n = int(text)
-    except ValueError:
-        n = -1
-    if n < 0:
-        raise argparse.ArgumentTypeError(f"expected a count >= 0, got {text!r}")
-    return n
-
-
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="edge-export", description=(
         "Export a MiniNet Edge checkpoint to ONNX (model.onnx), optionally INT8 (model.int8.onnx), "
@@ -50,7 +40,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--val", type=Path, help="ICDAR-2015-layout folder (images/, gt/) for the accuracy gate")
     p.add_argument("--val-ids", default="201-250", help="image ids of --val to use (default 201-250, held out)")
     p.add_argument("--exclude-nodes", default="", help="comma-separated node names to keep FP32 in INT8")
-    p.add_argument("--auto-exclude", type=_count, default=4, metavar="N",
+    p.add_argument("--auto-exclude", type=int, default=4, metavar="N",
                    help="while the accuracy gate fails, keep up to N more nodes FP32, worst per-layer "
                         "quantization error first, re-checking the gate each time (default 4; 0: off)")
     p.add_argument("--approx-selu", action="store_true",
@@ -70,11 +60,20 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as e:
         print(f"edge-export: error: {e}", file=sys.stderr)
         return 2
+    from quantize.static import QuantizationError, calibration_options
+
+    try:  # option values that would otherwise only fail after the slow export
+        if args.auto_exclude < 0:
+            raise ValueError(f"--auto-exclude must be >= 0, got {args.auto_exclude}")
+        if args.calib_percentile is not None:
+            calibration_options(args.calib_method or "percentile", args.calib_percentile, False)
+    except (ValueError, QuantizationError) as e:
+        print(f"edge-export: error: {e}", file=sys.stderr)
+        return 1
     from export.onnx_export import ExportError
     from export.pipeline import ExportOptions, GateFailed, run_export
     from mininet.checkpoint import CheckpointError
     from quantize.calibration import CalibrationError
-    from quantize.static import QuantizationError
 
     opts = ExportOptions(
         checkpoint=args.checkpoint, outdir=args.outdir, int8=args.int8, calib=args.calib,

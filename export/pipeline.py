@@ -370,8 +370,10 @@ def _int8_stage(opts, meta, model, raw, x_check, raw_ref, input_size, batch, fee
     log(f"accuracy: text IoU fp32 {res['fp32']['iou']:.2f} %, int8 {res['int8']['iou']:.2f} % "
         f"(drop {drop:.2f} points, limit {opts.max_iou_drop})")
     if not acc["passed"]:
-        hint = (f"--auto-exclude {opts.auto_exclude} kept {len(best['excluded']) - len(opts.exclude_nodes)} node(s) FP32; "
-                "try a larger --auto-exclude, more --calib-count or --calib-method percentile"
+        tried = len(attempts[-1]["excluded"]) - len(opts.exclude_nodes)
+        hint = (f"--auto-exclude {opts.auto_exclude} tried {tried} node(s) in FP32, the shipped attempt keeps "
+                f"{len(best['excluded']) - len(opts.exclude_nodes)}; try a larger --auto-exclude, more --calib-count "
+                "or --calib-method percentile"
                 if opts.auto_exclude else "try --auto-exclude 4, or see layer_error in export-report.md for nodes to exclude")
         failures.append((f"accuracy gate failed: INT8 text IoU drops {drop:.2f} points > --max-iou-drop "
                          f"{opts.max_iou_drop} ({hint})", 3))

@@ -127,7 +127,7 @@ def test_accuracy_gate_failure_exits_nonzero_and_keeps_the_report(work, int8_run
     excluded = work.get("suggested") or []
     rc = main([str(work["ckpt"]), "-o", str(out), "--int8", "--calib", str(work["calib"]), "--calib-count", "2",
                "--val", str(work["val"]), "--val-ids", "1-2", "--input-size", SIZE, "--latency-runs", "10",
-               "--max-iou-drop", "-1000", "--exclude-nodes", ",".join(excluded)])
+               "--max-iou-drop", "-1000", "--exclude-nodes", ",".join(excluded), "--auto-exclude", "0"])
     assert rc == 3
     _one_line_error(capsys, "accuracy gate failed", "--max-iou-drop")
     rep = json.loads((out / "export-report.json").read_text())
@@ -137,6 +137,55 @@ def test_accuracy_gate_failure_exits_nonzero_and_keeps_the_report(work, int8_run
     if excluded:  # an excluded node has no Q/DQ around it: fewer INT8 kernels than before
         before = json.loads((work["root"] / "out-int8" / "export-report.json").read_text())["coverage"]
         assert rep["coverage"]["int8_nodes"] < before["int8_nodes"]
+
+
+@pytest.mark.slow
+def test_auto_exclude_keeps_the_most_sensitive_nodes_fp32_until_the_gate_passes_or_n(work, int8_run, capsys):
+    # An unreachable gate: the loop must run its N rounds, each adding the node measured to cost
+    # the logits most, re-quantizing and re-checking; the best attempt ships and the report says why.
+    out = work["root"] / "out-auto"
+    rc = main([str(work["ckpt"]), "-o", str(out), "--int8", "--calib", str(work["calib"]), "--calib-count", "4",
+               "--val", str(work["val"]), "--val-ids", "1-2", "--input-size", SIZE, "--latency-runs", "10",
+               "--max-iou-drop", "-1000", "--auto-exclude", "2"])
+    assert rc == 3
+    _one_line_error(capsys, "accuracy gate failed", "--auto-exclude 2 tried 2 node(s) in FP32")
+    rep = json.loads((out / "export-report.json").read_text())
+    ae = rep["int8"]["auto_exclude"]
+    attempts = ae["attempts"]
+    assert [len(a["excluded"]) for a in attempts] == [0, 1, 2]
+    assert attempts[2]["excluded"][:1] == attempts[1]["excluded"]
+    top = ae["sensitivity"]["top"]
+    assert attempts[1]["excluded"] == [top[0]["node"]] and top[0]["gain_db"] >= top[-1]["gain_db"]
+    assert all(a["passed"] is False for a in attempts)
+    chosen = attempts[ae["chosen_attempt"] - 1]
+    assert chosen["text_iou_drop_points"] == min(a["text_iou_drop_points"] for a in attempts)
+    assert rep["int8"]["nodes_excluded"] == chosen["excluded"]
+    assert rep["accuracy"]["int8"]["iou"] == chosen["int8_iou"]
+    md = (out / "export-report.md").read_text()
+    assert "Automatic exclusion (`--auto-exclude 2`)" in md and top[0]["node"] in md
+    # a passing gate stops at the first attempt
+    first = json.loads((work["root"] / "out-int8" / "export-report.json").read_text())["int8"]
+    assert len(first["auto_exclude"]["attempts"]) == 1 and first["nodes_excluded"] == []
+
+
+@pytest.mark.slow
+def test_approx_selu_turns_every_selu_island_into_a_uint8_lookup(work, int8_run):
+    out = work["root"] / "out-approx"
+    rc = main([str(work["ckpt"]), "-o", str(out), "--int8", "--approx-selu", "--calib", str(work["calib"]),
+               "--calib-count", "4", "--val", str(work["val"]), "--val-ids", "1-2", "--input-size", SIZE,
+               "--latency-runs", "10", "--max-iou-drop", "100"])
+    assert rc == 0
+    rep = json.loads((out / "export-report.json").read_text())
+    before = json.loads((work["root"] / "out-int8" / "export-report.json").read_text())["coverage"]
+    cov = rep["coverage"]
+    sa = rep["int8"]["selu_approximation"]
+    assert sa["nodes"] == before["fp32_by_op"]["Selu"] > 0
+    assert "Selu" not in cov["fp32_by_op"] and cov["int8_by_op"]["QLinearLeakyRelu"] == sa["nodes"]
+    assert cov["qdq_conversion_nodes"] < before["qdq_conversion_nodes"]
+    assert all(0 < site["slope_over_alpha"] <= 1 for site in sa["sites"])
+    q = onnx.load(str(out / "model.int8.onnx"))
+    assert {p.key: p.value for p in q.metadata_props}["selu_approximation"] == "leakyrelu-fitted"
+    assert "SELU approximation (`--approx-selu`)" in (out / "export-report.md").read_text()
 
 
 @pytest.mark.slow
@@ -184,6 +233,8 @@ def test_size_not_divisible_by_64(work, tmp_path, capsys):
     (["--int8"], ["--int8 needs --calib"]),
     (["--preset", "sse2"], ["unknown quantization preset", "avx2"]),
     (["--batch", "zero"], ["--batch"]),
+    (["--int8", "--calib-method", "percentile", "--calib-percentile", "20"], ["calibration percentile", "20"]),
+    (["--auto-exclude", "-1"], ["--auto-exclude must be >= 0"]),
     (["--int8", "--calib", "/nonexistent/calib"], ["calibration source not found"]),
 ])
 def test_bad_options_fail_with_one_line(work, tmp_path, capsys, args, words):
