@@ -36,12 +36,13 @@ def _island_model(path, in_scale=0.03, in_zero=170, out_scale=0.02, out_zero=85)
 def test_fitted_slope_beats_the_derivative_at_zero_and_keeps_the_positive_side_exact():
     site = {"in_scale": 0.03, "in_zero": 170, "out_scale": 0.02, "out_zero": 85, "dtype": np.uint8,
             "alpha": SELU_ALPHA, "gamma": SELU_GAMMA}
-    slope, err, err_alpha = fit_slope(site)
-    assert 0 < slope < SELU_ALPHA and err < err_alpha
-    # weights only on the positive codes: any slope is exact there
+    slope, err, err_alpha, zero = fit_slope(site)
+    assert 0 < slope < SELU_ALPHA and err < err_alpha and zero == 85
+    # weights only on the positive codes: the slope does not matter there, only rounding is left
     w = np.zeros(256)
     w[171:] = 1
-    assert fit_slope(site, w)[1] == 0.0
+    _, err_pos, err_pos_alpha, _ = fit_slope(site, w)
+    assert err_pos == err_pos_alpha < 0.5
 
 
 def test_island_becomes_one_fused_lookup_close_to_selu(tmp_path):
@@ -65,14 +66,17 @@ def test_island_becomes_one_fused_lookup_close_to_selu(tmp_path):
     xq = np.clip(np.rint(x / 0.03) + 170, 0, 255)
     pos = xq > 170
     np.testing.assert_array_equal(approx[pos], exact[pos])  # x > 0: bit-exact codes
-    assert approx.min() == pytest.approx(-1.70) == exact.min()  # floored by the output range like SELU
-    # the worst gap of the two-segment stand-in (near the knee, x ~ -1.6: SELU -1.42, floor -1.70)
-    assert np.abs(approx - exact).max() <= 0.3
-    # on inputs distributed like the calibration ones the mean gap is ~3 codes (0.02 each); the
-    # slope of SELU at 0- (s = alpha) would give ~0.13
+    # floored like SELU: at the calibrated minimum, or higher where the fit raised the floor
+    raised = info["sites"][0].get("floor_raised_codes", 0)
+    assert exact.min() == pytest.approx(-1.70) and 0 <= raised < 85 / 2
+    assert approx.min() == pytest.approx(-1.70 + 0.02 * raised)
+    # the worst gap of the two-segment stand-in, near its knee (0.28 with the floor left at -1.70)
+    assert np.abs(approx - exact).max() <= 0.25
+    # on inputs distributed like the calibration ones the mean gap is ~2 codes (0.02 each); the
+    # slope of SELU at 0- (s = alpha) gives ~0.13, the fitted slope without the floor ~0.059
     xs = (rng.standard_normal((1, 4, 8, 8)) * 1.5).astype(np.float32)
     gap = make_session(tmp_path / "leaky.onnx").run(None, {"input": xs})[0] - make_session(src).run(None, {"input": xs})[0]
-    assert np.abs(gap).mean() <= 0.08
+    assert np.abs(gap).mean() <= 0.05
 
 
 def test_model_without_islands_is_left_alone(tmp_path):
