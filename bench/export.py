@@ -11,6 +11,8 @@ intra-op spinning setting. Models (same class count for MiniNet and ERFNet):
                          reduce_range) (what model.int8.onnx ships)
 - mininet int8 nosubpix  INT8 without the sub-pixel rewrite
 - mininet int8 nofusesep INT8 without the separable-conv fusion
+- mininet int8 approx-selu  shipped INT8 + --approx-selu (every SELU island -> a fitted
+                         QLinearLeakyRelu table; an approximation, opt-in, checked for accuracy)
 - erfnet fp32 / int8     same pipeline (the MiniNet rewrites find nothing to change in ERFNet)
 
 Each figure carries wall-clock p50/p90/min and the process CPU time per run: on a shared machine
@@ -89,7 +91,7 @@ def main(argv=None) -> int:
     ap.add_argument("--rounds", type=int, default=10)
     ap.add_argument("--per-round", type=int, default=5)
     ap.add_argument("--spinning", choices=["both", "on", "off"], default="both")
-    ap.add_argument("--calib-count", type=int, default=32)
+    ap.add_argument("--calib-count", type=int, default=200, help="as edge-export's default")
     ap.add_argument("--no-erfnet", action="store_true")
     ap.add_argument("--no-accuracy", action="store_true")
     ap.add_argument("--profile", action="store_true", help="also report per-op kernel-time shares")
@@ -147,6 +149,11 @@ def main(argv=None) -> int:
             q = tmp / f"{arch}-{label.replace(' ', '-')}.onnx"
             quantize_model(src, q, calib, preset)
             paths[f"{arch} {label}"] = q
+            if arch == "mininet" and label == "int8 shipped":
+                from quantize.selu_approx import approximate_selu
+                qa = tmp / f"{arch}-int8-approx-selu.onnx"
+                approximate_selu(q, qa, calib)
+                paths[f"{arch} int8 approx-selu"] = qa
 
     t0 = time.perf_counter()
     build("mininet", mininet)
@@ -178,6 +185,10 @@ def main(argv=None) -> int:
             "int8_over_fp32_p50": round(p50[mn_int8] / p50[mn_fp32], 3),
             "int8_over_fp32_cpu": round(cpu[mn_int8] / cpu[mn_fp32], 3),
             "shipped_int8_over_shipped_fp32_p50": round(p50["mininet int8 shipped"] / p50["mininet fp32 shipped"], 3),
+            "shipped_int8_over_shipped_fp32_cpu": round(cpu["mininet int8 shipped"] / cpu["mininet fp32 shipped"], 3),
+            "approx_selu_int8_over_shipped_fp32_p50": round(p50["mininet int8 approx-selu"] / p50["mininet fp32 shipped"], 3),
+            "approx_selu_int8_over_shipped_fp32_cpu": round(cpu["mininet int8 approx-selu"] / cpu["mininet fp32 shipped"], 3),
+            "approx_selu_int8_over_shipped_fp32_min": round(mins["mininet int8 approx-selu"] / mins["mininet fp32 shipped"], 3),
             "shipped_fp32_over_raw_cpu": round(cpu["mininet fp32 shipped"] / cpu["mininet fp32 raw"], 3),
             "fp32_over_roofline": round(p50[mn_fp32] / roofline_ms, 3),
             "best_over_roofline": round(p50[mn_best] / roofline_ms, 3),
@@ -206,7 +217,10 @@ def main(argv=None) -> int:
         print(f"INT8/FP32 p50 {ratios['int8_over_fp32_p50']} (target <= 0.5; {mn_int8} vs {mn_fp32}); "
               f"CPU-time ratio {ratios['int8_over_fp32_cpu']}; shipped/shipped p50 "
               f"{ratios['shipped_int8_over_shipped_fp32_p50']}")
-        print(f"INT8/FP32 shipped on min latency {ratios['int8_over_fp32_min']}")
+        print(f"INT8/FP32 shipped on min latency {ratios['int8_over_fp32_min']}, on CPU time "
+              f"{ratios['shipped_int8_over_shipped_fp32_cpu']}")
+        print(f"INT8 --approx-selu / FP32 shipped: p50 {ratios['approx_selu_int8_over_shipped_fp32_p50']}, min "
+              f"{ratios['approx_selu_int8_over_shipped_fp32_min']}, CPU time {ratios['approx_selu_int8_over_shipped_fp32_cpu']}")
         print(f"FP32/roofline {ratios['fp32_over_roofline']} (target <= 2.5); best form/roofline "
               f"{ratios['best_over_roofline']}; shipped FP32 min/roofline {ratios['fp32_over_roofline_min']}")
         if "erfnet_over_mininet_best_forms" in ratios:
@@ -217,14 +231,15 @@ def main(argv=None) -> int:
 
     if args.profile:
         results["op_shares_pct_spinning_off"] = {k: op_shares(paths[k], x) for k in
-                                                 ("mininet fp32 raw", "mininet fp32 shipped", "mininet int8 shipped")}
+                                                 ("mininet fp32 raw", "mininet fp32 shipped", "mininet int8 shipped",
+                                                  "mininet int8 approx-selu")}
         for k, v in results["op_shares_pct_spinning_off"].items():
             print(f"op shares {k}: {v}")
 
     if trained and not args.no_accuracy and (SHARED / "icdar2015").is_dir():
         from mininet.evaluation import evaluate_folder
         acc = {}
-        for label in ("mininet fp32 shipped", "mininet int8 shipped"):
+        for label in ("mininet fp32 shipped", "mininet int8 shipped", "mininet int8 approx-selu"):
             r = evaluate_folder(str(paths[label]), SHARED / "icdar2015", ids=set(range(201, 251)), threads=2)
             acc[label] = {k: r[k] for k in ("iou", "precision", "recall", "images")}
         base = acc["mininet fp32 shipped"]["iou"]
