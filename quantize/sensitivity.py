@@ -63,31 +63,44 @@ def _excluded_like_ort(qdq: onnx.ModelProto, float_model: onnx.ModelProto, name:
     def still_quantized(t: str) -> bool:
         return fprod.get(t) in others or any(c in others for c in fcons.get(t, []))
 
+    producer = {o: n for n in g.node for o in n.output}
+    taken = have_init | values
     for k, fi in enumerate(fnode.input):
-        if not fi or qnode.input[k] == fi:
-            continue
-        if fi in finits:  # a weight or bias: float
-            if fi not in have_init:
-                g.initializer.append(finits[fi])
-                have_init.add(fi)
-            qnode.input[k] = fi
+        p = producer.get(qnode.input[k])
+        if not fi or p is None or p.op_type != "DequantizeLinear":
+            continue  # already float
+        if fi in finits:  # a weight or bias: float (pre-processing may have merged equal ones, so a
+            fresh = fi    # quantized copy can carry the float name: give the float one its own)
+            while fresh in taken:
+                fresh += "_float"
+            t = onnx.TensorProto()
+            t.CopyFrom(finits[fi])
+            t.name = fresh
+            g.initializer.append(t)
+            taken.add(fresh)
+            qnode.input[k] = fresh
         elif fi in values and not still_quantized(fi):
             qnode.input[k] = fi
     # Outputs no other quantized node reads: their readers take the float tensor (skip Q -> DQ).
-    dq_of: dict[str, list] = {}
     q_of = {n.input[0]: n for n in g.node if n.op_type == "QuantizeLinear"}
-    for n in g.node:
-        if n.op_type == "DequantizeLinear":
-            dq_of.setdefault(n.input[0], []).append(n)
-    for t in fnode.output:
+    graph_outputs = {o.name for o in g.output}
+    for k, fo in enumerate(fnode.output):
+        t = qnode.output[k]
         q = q_of.get(t)
-        if q is None or any(c in others for c in fcons.get(t, [])):
+        if q is None or any(c in others for c in fcons.get(fo, [])):
             continue
-        for dq in dq_of.get(q.output[0], []):
+        dqs = [n for n in g.node if n.op_type == "DequantizeLinear" and n.input[0] == q.output[0]]
+        for dq in dqs:
+            if dq.output[0] in graph_outputs:  # the model output itself: the node writes it again
+                qnode.output[k] = dq.output[0]
+        for dq in dqs:
             for n in g.node:
-                for k, i in enumerate(n.input):
-                    if i == dq.output[0]:
-                        n.input[k] = t
+                for j, i in enumerate(n.input):
+                    if i == dq.output[0] and n is not q:
+                        n.input[j] = qnode.output[k]
+        if qnode.output[k] != t:
+            for n in [q, *dqs]:
+                g.node.remove(n)
     used = {i for n in g.node for i in n.input} | {o.name for o in g.output}
     while True:  # drop the Q/DQ nodes nothing reads any more
         dead = [n for n in g.node if n.op_type in ("QuantizeLinear", "DequantizeLinear") and n.output[0] not in used]
