@@ -245,8 +245,6 @@ def _int8_stage(opts, meta, model, raw, x_check, raw_ref, input_size, batch, fee
     the next quantized node in FP32, ranked by measured sensitivity (quantize.sensitivity: logits
     SQNR gained with that node alone in FP32, on calibration images), and check again.
     Calibration runs once (its tensor ranges are cached); the best attempt is shipped."""
-    import shutil
-
     from export.timing import make_session
     from quantize.calibration import load_calibration_images
     from quantize.coverage import int8_coverage
@@ -292,12 +290,6 @@ def _int8_stage(opts, meta, model, raw, x_check, raw_ref, input_size, batch, fee
             set_metadata(q, build_metadata(meta, input_size, "int8") | extra_meta)
             onnx.checker.check_model(q)
             save_model(q, out_k)
-            # Per-layer error on a few real inputs (augmented models output every tensor: memory).
-            try:
-                le = layer_errors(pre, out_k, calib[: min(4, len(calib))],
-                                  quantized_op_types=qinfo["op_types_quantized"], excluded=excluded)
-            except Exception as e:  # debugging aid: never fails the export
-                le = {"error": f"{type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}"}
             acc = None
             if opts.val is not None:
                 if fp32_acc is None:
@@ -306,7 +298,7 @@ def _int8_stage(opts, meta, model, raw, x_check, raw_ref, input_size, batch, fee
             drop = round(fp32_acc["iou"] - acc["iou"], 3) if acc else None
             att = {"excluded": list(excluded), "int8_iou": acc["iou"] if acc else None, "text_iou_drop_points": drop,
                    "passed": None if acc is None else drop <= opts.max_iou_drop, "path": out_k, "qinfo": qinfo,
-                   "layer_error": le, "accuracy": acc}
+                   "accuracy": acc}
             attempts.append(att)
             if acc is not None:
                 log(f"int8 attempt {k + 1}: {len(excluded)} node(s) kept FP32"
@@ -334,8 +326,14 @@ def _int8_stage(opts, meta, model, raw, x_check, raw_ref, input_size, batch, fee
         best = next((a for a in attempts if a["passed"]), None) or min(
             attempts, key=lambda a: (a["text_iou_drop_points"] if a["text_iou_drop_points"] is not None else 0.0,
                                      len(a["excluded"])))
-        shutil.copyfile(best["path"], td / "chosen.onnx")
-        save_model(onnx.load(str(td / "chosen.onnx")), int8_path)
+        save_model(onnx.load(str(best["path"])), int8_path)  # atomic, one-line error on a full disk
+        # Per-layer error of the shipped model on a few real inputs (augmented models output every
+        # tensor: memory).
+        try:
+            le = layer_errors(pre, int8_path, calib[: min(4, len(calib))],
+                              quantized_op_types=best["qinfo"]["op_types_quantized"], excluded=best["excluded"])
+        except Exception as e:  # debugging aid: never fails the export
+            le = {"error": f"{type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}"}
     report["int8"] = {"path": str(int8_path), "size_mb": _file_mb(int8_path), **best["qinfo"]}
     if opts.val is not None and (opts.auto_exclude or len(attempts) > 1):
         report["int8"]["auto_exclude"] = {
@@ -345,7 +343,7 @@ def _int8_stage(opts, meta, model, raw, x_check, raw_ref, input_size, batch, fee
             "attempts": [{"excluded": a["excluded"], "int8_iou": a["int8_iou"],
                           "text_iou_drop_points": a["text_iou_drop_points"], "passed": a["passed"],
                           **({"then_excluded": a["next"]} if "next" in a else {})} for a in attempts]}
-    report["layer_error"] = best["layer_error"]
+    report["layer_error"] = le
     log(f"wrote {int8_path} ({report['int8']['size_mb']} MB)")
     report["coverage"] = int8_coverage(int8_path)
     cov = report["coverage"]
