@@ -63,11 +63,14 @@ def to_markdown(r: dict) -> str:
         if sa:
             out += [f"SELU approximation (`--approx-selu`): {sa['nodes']} SELU islands (DQ → Selu → Q) rewritten to "
                     "DQ(scale·γ) → LeakyRelu(s) → Q, which ORT fuses into QLinearLeakyRelu (one uint8 table); s "
-                    f"fitted per node on the calibration images. Output-code RMS error vs the exact SELU: mean "
+                    "and the floor fitted per node on the calibration images. Output-code RMS error vs the float SELU: mean "
                     f"{sa.get('mean_rms_code_error')}, worst {sa.get('max_rms_code_error')} codes. This is an "
                     "approximation of the trained network: the accuracy gate below is what accepts it.", ""]
         ae = q.get("auto_exclude")
-        if ae:
+        if ae and len(ae["attempts"]) == 1 and ae["attempts"][0]["passed"]:
+            out += [f"Automatic exclusion (`--auto-exclude {ae['max_nodes']}`): not needed, the first attempt "
+                    "passed the accuracy gate.", ""]
+        elif ae:
             out += [f"Automatic exclusion (`--auto-exclude {ae['max_nodes']}`): while the accuracy gate failed, the "
                     "quantized node whose FP32 form alone raised the INT8 logits' SQNR (vs FP32, on calibration "
                     "images) most was kept FP32, and the model re-quantized and re-checked. Attempt "
