@@ -63,6 +63,8 @@ def main(argv: list[str] | None = None) -> int:
     from quantize.static import QuantizationError, calibration_options
 
     try:  # option values that would otherwise only fail after the slow export
+        if args.approx_selu and not args.int8:
+            raise ValueError("--approx-selu changes the INT8 model: it needs --int8")
         if args.auto_exclude < 0:
             raise ValueError(f"--auto-exclude must be >= 0, got {args.auto_exclude}")
         if args.calib_percentile is not None:

@@ -235,6 +235,7 @@ def test_size_not_divisible_by_64(work, tmp_path, capsys):
     (["--batch", "zero"], ["--batch"]),
     (["--int8", "--calib-method", "percentile", "--calib-percentile", "20"], ["calibration percentile", "20"]),
     (["--auto-exclude", "-1"], ["--auto-exclude must be >= 0"]),
+    (["--approx-selu"], ["--approx-selu", "needs --int8"]),
     (["--int8", "--calib", "/nonexistent/calib"], ["calibration source not found"]),
 ])
 def test_bad_options_fail_with_one_line(work, tmp_path, capsys, args, words):
