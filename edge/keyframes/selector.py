@@ -16,7 +16,7 @@ Modes (the paper's ablation, Fig. 6):
   quality), no text anywhere → the best quality.
 
 Bounds: at most ``max_window`` frames are held (their references: the caller must not reuse a
-frame's buffer after pushing it). A keyframe is emitted at most ``max_after(max_window)`` frames
+frame's buffer after pushing it), each with its half-size copy (a quarter of its bytes more). A keyframe is emitted at most ``max_after(max_window)`` frames
 after its base keyframe (``(max_window − 1) // 3``; 9 frames = 0.36 s at 25 fps by default), plus
 one model call on at most ⌈max_window / 3⌉ frames.
 """
