@@ -146,3 +146,12 @@ def writer(root: str, seed: int) -> None:
 if __name__ == "__main__":
     if sys.argv[1] == "writer":
         writer(sys.argv[2], int(sys.argv[3]))
+
+
+def wait_for(cond, timeout: float, what: str) -> None:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if cond():
+            return
+        time.sleep(0.05)
+    raise AssertionError(f"timed out after {timeout} s waiting for {what}")

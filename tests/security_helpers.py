@@ -106,3 +106,19 @@ class SecureMosquitto(Mosquitto):
 
 
 __all__ = ["TestPKI", "SecureMosquitto", "secret_file", "free_port", "OPENSSL", "MOSQUITTO", "MOSQUITTO_PASSWD"]
+
+
+# Uplink settings that drain a test queue in seconds (the real defaults pace for a radio link).
+FAST = dict(rate_bytes_s=2_000_000, burst_bytes=200_000, ack_timeout_s=2.0, retry_base_s=0.2, retry_max_s=1.0,
+            link_retry_max_s=0.3)
+
+
+def drain_all(box, transport, timeout: float = 20) -> None:
+    """Deliver everything queued in ``box`` over ``transport``; fails with the uplink's last error."""
+    from edge.outbox import Uplink, UplinkConfig
+
+    up = Uplink(box, transport, UplinkConfig(**FAST))
+    try:
+        assert up.drain(timeout), up.stats.last_error
+    finally:
+        up.stop()

@@ -17,7 +17,7 @@ from edge.outbox import envelope as env_mod
 from edge.outbox.ground import GroundHTTPServer, GroundStore
 from edge.outbox.transports import ItemRejected, Transport
 
-from outbox_helpers import MOSQUITTO, Ground, Mosquitto, free_port, ground_db, jpeg
+from outbox_helpers import MOSQUITTO, Ground, Mosquitto, free_port, ground_db, jpeg, wait_for
 
 needs_mosquitto = pytest.mark.skipif(MOSQUITTO is None, reason="Debian's mosquitto broker is not installed "
                                      "(apt-get install mosquitto; listed in scripts/system-packages.txt)")
@@ -59,15 +59,6 @@ def run_uplink(up: Uplink):
     t = threading.Thread(target=up.run, args=(stop,), daemon=True)
     t.start()
     return stop, t
-
-
-def wait_for(cond, timeout: float, what: str) -> None:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if cond():
-            return
-        time.sleep(0.05)
-    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
 
 
 def new_box(tmp_path) -> Outbox:

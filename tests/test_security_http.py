@@ -21,11 +21,9 @@ from edge.security.receiver import RateLimiter, TokenTable
 from edge.security.tls import client_context, server_context
 
 from outbox_helpers import ground_db, jpeg
-from security_helpers import OPENSSL, TestPKI, secret_file
+from security_helpers import FAST, OPENSSL, TestPKI, drain_all, secret_file
 
 TOKENS = {"uav1": "t1-" + "a" * 40, "uav2": "t2-" + "b" * 40}
-FAST = dict(rate_bytes_s=2_000_000, burst_bytes=200_000, ack_timeout_s=2.0, retry_base_s=0.2, retry_max_s=1.0,
-            link_retry_max_s=0.3)
 
 
 @pytest.fixture()
@@ -219,11 +217,7 @@ def test_uplink_over_https_with_token_delivers_everything(serve, tmp_path, pki, 
     box, ids = _box(tmp_path, 4)
     tok = secret_file(tmp_path / "uav1.token", TOKENS["uav1"] + "\n")
     t = make_transport("http", {"url": srv.url, "ca_file": str(pki.ca), "token_file": str(tok)})
-    up = Uplink(box, t, UplinkConfig(**FAST))
-    try:
-        assert up.drain(20), up.stats.last_error
-    finally:
-        up.stop()
+    drain_all(box, t)
     assert set(srv.store.ids()) == ids
     assert TOKENS["uav1"] not in t.describe() + repr(t.config)
 
@@ -254,12 +248,8 @@ def test_mutual_tls_the_certificate_names_the_vehicle(serve, tmp_path, pki):
     # and through the uplink, with the certificate in the transport config
     box, ids = _box(tmp_path, 2, vehicle="uav2")
     crt, key = pki.uav2
-    up = Uplink(box, make_transport("http", {"url": srv.url, "ca_file": str(pki.ca), "cert_file": str(crt),
-                                             "key_file": str(key)}), UplinkConfig(**FAST))
-    try:
-        assert up.drain(20), up.stats.last_error
-    finally:
-        up.stop()
+    drain_all(box, make_transport("http", {"url": srv.url, "ca_file": str(pki.ca), "cert_file": str(crt),
+                                             "key_file": str(key)}))
     assert set(srv.store.ids()) == ids | {"m1"}
 
 
@@ -293,13 +283,8 @@ def test_edge_ground_cli_serves_https_with_tokens(tmp_path, pki, token_file):
         wait_port(port)
         box, ids = _box(tmp_path, 3)
         tok = secret_file(tmp_path / "uav1.token", TOKENS["uav1"])
-        up = Uplink(box, make_transport("http", {"url": f"https://localhost:{port}/v1/keyframes",
-                                                 "ca_file": str(pki.ca), "token_file": str(tok)}),
-                    UplinkConfig(**FAST))
-        try:
-            assert up.drain(20), up.stats.last_error
-        finally:
-            up.stop()
+        drain_all(box, make_transport("http", {"url": f"https://localhost:{port}/v1/keyframes",
+                                                 "ca_file": str(pki.ca), "token_file": str(tok)}))
     finally:
         proc.send_signal(signal.SIGTERM)
         proc.communicate(timeout=10)

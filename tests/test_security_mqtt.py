@@ -14,25 +14,14 @@ from edge.outbox import envelope as env_mod
 from edge.outbox.ground import GroundMQTTSubscriber, GroundStore
 from edge.outbox.transports.mqtt import MQTTSecurity, new_client
 
-from outbox_helpers import jpeg
-from security_helpers import MOSQUITTO, MOSQUITTO_PASSWD, OPENSSL, SecureMosquitto, TestPKI, secret_file
+from outbox_helpers import jpeg, wait_for
+from security_helpers import FAST, MOSQUITTO, MOSQUITTO_PASSWD, OPENSSL, SecureMosquitto, TestPKI, drain_all, secret_file
 
 pytestmark = pytest.mark.skipif(MOSQUITTO is None or MOSQUITTO_PASSWD is None or OPENSSL is None,
                                 reason="needs Debian's mosquitto (with mosquitto_passwd) and openssl "
                                        "(listed in scripts/system-packages.txt)")
 
 PASSWORDS = {"uav1": "uav1-pw-5b0c1e7d", "uav2": "uav2-pw-90af22c1", "ground": "ground-pw-77e1d0aa"}
-FAST = dict(rate_bytes_s=2_000_000, burst_bytes=200_000, ack_timeout_s=2.0, retry_base_s=0.2, retry_max_s=1.0,
-            link_retry_max_s=0.3)
-
-
-def wait_for(cond, timeout: float, what: str) -> None:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if cond():
-            return
-        time.sleep(0.05)
-    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
 
 
 @pytest.fixture(scope="module")
@@ -227,13 +216,8 @@ def test_edge_ground_cli_logs_in_over_tls(tmp_path, broker, pki, pwfiles):
         assert "ready" in ready and "(tls/user ground)" in ready, ready
         box = new_box(tmp_path)
         ids = {box.enqueue(jpeg(np.random.default_rng(7), 32, 24)).id for _ in range(3)}
-        up = Uplink(box, make_transport("mqtt", mqtt_settings(broker, pki, tmp_path, username="uav1",
-                                                              password_file=str(pwfiles["uav1"]))),
-                    UplinkConfig(**FAST))
-        try:
-            assert up.drain(20), up.stats.last_error
-        finally:
-            up.stop()
+        drain_all(box, make_transport("mqtt", mqtt_settings(broker, pki, tmp_path, username="uav1",
+                                                             password_file=str(pwfiles["uav1"]))))
     finally:
         proc.send_signal(signal.SIGTERM)
         _, err = proc.communicate(timeout=10)
