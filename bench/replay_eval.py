@@ -1,10 +1,12 @@
 """The paper's keyframe evaluation (Fig. 6) on the shared recordings, all modes at equal budgets.
 
-    python bench/replay_eval.py --model M.onnx [--only text,euroc,motion,hover] [--out bench/out/replay_eval.json]
+    python bench/replay_eval.py --model M.onnx [--only text,euroc,motion,hover] [--folds N] [--out bench/out/replay_eval.json]
 
 Per recording: words Tesseract reads on the keyframes (recall of a word list where the recording
 has known text) and ORB bag-of-words place recognition of held-back query frames, at 100 / 50 /
 20 % of the base keyframe count. Protocol: edge/evaluation/experiment.py and docs/keyframes.md.
+``--folds``: how many disjoint held-back query sets per recording (default: all of them, i.e.
+every frame is a query once, where no OCR runs; 3 where it does, OCR being most of the time).
 """
 
 from __future__ import annotations
@@ -94,6 +96,10 @@ def main() -> int:
     ap.add_argument("--budgets", default="100,50,20")
     ap.add_argument("--max-window", type=int, default=64)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--paper-window", action="store_true",
+                    help="every window frame competes (the paper as written), not only those showing new content")
+    ap.add_argument("--folds", type=int, default=0,
+                    help="held-back query sets per recording (0: all without OCR, 3 with OCR)")
     ap.add_argument("--out", default=str(REPO / "bench" / "out" / "replay_eval.json"))
     args = ap.parse_args()
     cv2.setNumThreads(1)
@@ -116,23 +122,25 @@ def main() -> int:
             frames = [(i, t, img, None) for i, t, img in rec.frames()]
             fps, label = rec.fps, path.name
         config = SelectorConfig(mode="full", fps=fps, max_window=args.max_window,
-                                visual=VisualTriggerConfig(max_frames=None))
+                                visual=VisualTriggerConfig(max_frames=None), new_content_only=not args.paper_window)
         t0 = time.time()
+        do_ocr = (words or words_of) is not None and tesseract_available()
+        folds = args.folds or (3 if do_ocr else q_every)
         ev = evaluate_recording(frames, config, seg, budgets=budgets, words=words, words_of=words_of,
-                                query_every=q_every, ocr=(words or words_of) is not None and tesseract_available(),
-                                log=lambda m: None)
+                                query_every=q_every, ocr=do_ocr, folds=folds, log=lambda m: None)
         results[name] = ev
-        print(f"\n== {name}: {label}, {len(frames)} frames @ {fps:g} fps, {ev['base_count']} base keyframes "
+        print(f"\n== {name}: {label}, {len(frames)} frames @ {fps:g} fps, {ev['base_count']} base keyframes in fold 0 "
               f"({time.time() - t0:.0f} s)")
         modes = ev["modes"]
         if "ocr" in ev:
             what = " ".join(words) if words else "each scene's ground-truth words"
-            print(f"  text, mean per-keyframe recall of {what} (set recall in brackets)")
+            print(f"  text, mean per-keyframe recall of {what} (set recall in brackets), mean of {ev['folds']} folds")
             for row in ev["ocr"]["budgets"]:
                 print(f"    {row['budget']:>4g}% n={row['count']:>5.1f}  " + "  ".join(
                     f"{m} {row['modes'][m]['mean_recall']:.3f} ({row['modes'][m]['set_recall']:.2f})" for m in modes))
         if "place" in ev:
-            print(f"  place, top-1 / top-5 of {ev['place']['queries']} held-back queries")
+            print(f"  place, top-1 / top-5 of {ev['place']['queries']} held-back queries "
+                  f"({ev['folds']} fold{'s' if ev['folds'] > 1 else ''} of every {q_every}th frame)")
             for row in ev["place"]["budgets"]:
                 print(f"    {row['budget']:>4g}% n={row['count']:>5.1f}  " + "  ".join(
                     f"{m} {row['modes'][m]['top1']:.2f}/{row['modes'][m]['top5']:.2f}" for m in modes))
@@ -144,7 +152,7 @@ def main() -> int:
         for b in budgets:
             sets = ev["sets"][f"{b:g}"]
             same = {m: len(set(sets[m]) & set(sets["base"])) for m in modes if m != "base"}
-            print(f"    {b:>4g}%: keyframes equal to base: " + ", ".join(f"{m} {v}/{len(sets['base'])}"
+            print(f"    {b:>4g}% (fold 0): keyframes equal to base: " + ", ".join(f"{m} {v}/{len(sets['base'])}"
                                                                       for m, v in same.items()))
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)

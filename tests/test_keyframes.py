@@ -249,3 +249,37 @@ def test_pose_only_trigger_falls_back_to_vision_when_telemetry_is_lost():
     assert reasons[0] == (0, "first_pose")
     assert [f for f, r in reasons if r == "translation"] == [11, 22, 33]  # every 1.1 m
     assert any(r.startswith("fallback_") and f >= 40 for f, r in reasons)
+
+
+@pytest.mark.parametrize("new_content_only", [True, False])
+def test_a_cut_is_not_answered_with_a_frame_from_before_it(new_content_only):
+    # Scene A (sharp) until frame 19, a cut to scene B (softer) at 20, where the V-SLAM
+    # re-initialises. Most of the window lies before the cut, where quality is higher.
+    a = texture(1)[:120, :160]
+    b = cv2.GaussianBlur(texture(2)[:120, :160], (0, 0), 1.5)
+    frames = [a.copy() if i < 20 else b.copy() for i in range(40)]
+    sel = KeyframeSelector(SelectorConfig(mode="quality", new_content_only=new_content_only),
+                           trigger=Scripted([0, 20]))
+    out = [k for i, f in enumerate(frames) for k in sel.push(f, i / 25.0)] + sel.finish()
+    kf = out[1]
+    assert kf.base_frame == 20 and kf.window == (14, 23)
+    if new_content_only:
+        assert 20 <= kf.frame <= 23  # scene B, which the base keyframe was made for
+    else:
+        assert kf.frame < 20  # the paper's window as written: a second copy of scene A
+
+
+def test_new_content_test_ignores_exposure_and_blur():
+    # A slow pan; the base keyframe (24) came out dark and blurred. The earlier, well-exposed frames
+    # of the same view must still compete (and win on quality): layout, not quality, decides.
+    coarse = cv2.resize(np.random.default_rng(3).integers(0, 256, (10, 56), dtype=np.uint8), (900, 160),
+                        interpolation=cv2.INTER_CUBIC)
+    tex = cv2.cvtColor(cv2.addWeighted(coarse, 0.7, texture(3)[:, :, 0], 0.3, 0), cv2.COLOR_GRAY2BGR)
+    frames = [pan(tex, i, speed=2) for i in range(40)]
+    frames[24] = cv2.GaussianBlur(cv2.convertScaleAbs(frames[24], alpha=0.4), (0, 0), 2)
+    records = []
+    sel = KeyframeSelector(SelectorConfig(mode="quality"), trigger=Scripted([0, 24]), on_frame=records.append)
+    out = [k for i, f in enumerate(frames) for k in sel.push(f, i / 25.0)] + sel.finish()
+    kf = out[1]
+    assert kf.window == (16, 27) and kf.frame != 24
+    assert sorted(r["index"] for r in records if r.get("window_of") == 24) == list(range(16, 28))

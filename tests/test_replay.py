@@ -210,3 +210,24 @@ def test_text_metrics_with_one_word_list_per_scene():
     assert m["mean_recall"] == pytest.approx((0.5 + 0.5 + 1.0) / 3)
     assert m["hits_per_keyframe"] == pytest.approx(4 / 3)
     assert m["set_recall"] == pytest.approx(3 / 4)  # CAFE, SALE, BIG of CAFE, COFFEE, SALE, BIG
+
+
+def test_folds_hold_every_frame_back_once_and_pool_the_queries():
+    from edge.evaluation.experiment import evaluate_recording
+    from edge.keyframes import SelectorConfig, VisualTriggerConfig
+
+    tex = texture(41, w=2400, h=200)
+    frames = [(i, i / 10.0, pan(tex, i, speed=6, w=200, h=150), None) for i in range(80)]
+    cfg = SelectorConfig(mode="quality", fps=10, max_window=12, visual=VisualTriggerConfig(max_frames=None))
+    kw = dict(modes=("base", "quality"), budgets=(100, 50), query_every=4, ocr=False, log=lambda m: None)
+    one = evaluate_recording(frames, cfg, None, folds=1, **kw)
+    every = evaluate_recording(frames, cfg, None, folds=4, **kw)
+    assert one["place"]["queries"] == 20 and one["folds"] == 1
+    assert every["place"]["queries"] == 80 and every["folds"] == 4  # each frame a query exactly once
+    assert len(every["base_count_folds"]) == 4
+    # Fold 0 is the single-fold protocol: same held-back frames, same keyframes.
+    assert every["sets"] == one["sets"]
+    for row in every["place"]["budgets"]:
+        d = row["vs_base"]["quality"]["top1"]
+        assert d["lo"] <= d["delta"] <= d["hi"] and 0.0 <= row["modes"]["base"]["top1"] <= 1.0
+    assert evaluate_recording(frames, cfg, None, folds=99, **kw)["folds"] == 4  # capped at query_every

@@ -62,6 +62,8 @@ SCHEMA: dict[str, dict[str, tuple[tuple[type, ...], Any, Any, str]]] = {
         "fps": ((int, float), 0.0, _nonneg, ">= 0 (0 = the camera's rate)"),
         "max_window": ((int,), 30, _pos, "> 0"),
         "track_width": ((int,), 320, lambda v: v >= 32, ">= 32"),
+        # false = the paper's candidate window as written (docs/keyframes.md, "New content only")
+        "new_content_only": ((bool,), True, None, ""),
         "t_min": ((int, float), 0.3, _pos, "> 0"),
         "r_min": ((int, float), 0.2, _pos, "> 0"),
         "min_interval_s": ((int, float), 0.0, _nonneg, ">= 0"),

@@ -1,6 +1,7 @@
 """The paper's keyframe evaluation (§IV-B, Fig. 6) on one recording, at equal keyframe budgets.
 
 1. Every ``query_every``-th frame is held back: the selector never sees it; it is a place query.
+   With ``folds`` > 1 this is repeated with the other held-back sets (every frame a query once).
 2. The base trigger runs once over the remaining stream: its keyframes are the 100 % budget.
 3. For each budget (100/50/20 % of the base count) the base keyframes are thinned evenly (a
    sparser V-SLAM: every 2nd, every 5th), and every mode selects from the windows of those base
@@ -103,72 +104,107 @@ def _mean_dicts(dicts: list[dict]) -> dict:
     return {k: float(np.mean([d[k] for d in dicts])) for k in keys}
 
 
+def _fold_split(frames, query_every: int, fold: int):
+    """(queries, stream frames) of one fold: fold f holds back every frame whose index is
+    (query_every // 2 + f) mod query_every, so the folds are disjoint and together hold back every frame."""
+    if not query_every:
+        return [], list(frames)
+    q0 = (query_every // 2 + fold) % query_every
+    return ([f for f in frames if f[0] % query_every == q0], [f for f in frames if f[0] % query_every != q0])
+
+
 def evaluate_recording(frames, config: SelectorConfig, segmenter, modes=("base", "quality", "semantic", "full"),
                        budgets=(100, 50, 20), words=None, query_every=10, ocr=True, place=True,
                        ocr_jobs=2, max_phases: int = 5, words_of: dict[int, list[str]] | None = None,
-                       log=print) -> dict:
+                       folds: int = 1, log=print) -> dict:
     """``frames``: list of (index, t, BGR image, pose). Returns the metrics as a JSON-able dict.
 
     ``words_of`` (frame index → word list) replaces ``words`` where each scene has its own text.
-    Metrics at a budget are means over its thinning phases; ``count`` is the mean set size.
-    ``sets`` holds phase 0's keyframes, ``sets_all`` every phase's.
+    ``folds`` (1 … ``query_every``): how many disjoint held-back query sets are evaluated, each
+    with its own stream, base keyframes, selections and vocabulary. Which frames are held back moves
+    every keyframe a little, and on a short recording that alone moves place top-1 by several
+    points; with all folds every frame is a query once, and the per-query hits of all folds are
+    pooled for the top-k figures and the paired interval. Text metrics are means over folds and
+    over each budget's thinning phases; ``count`` is the mean set size. ``sets`` holds fold 0's
+    phase-0 keyframes, ``sets_all`` fold 0's phases.
     """
     modes = [m for m in modes if m in ("base", "quality") or segmenter is not None]
-    q0 = query_every // 2
-    queries = [f for f in frames if query_every and f[0] % query_every == q0]
-    stream_frames = [f for f in frames if not (query_every and f[0] % query_every == q0)]
-    stream = [(t, img, pose) for _, t, img, pose in stream_frames]
-    ids = [i for i, *_ in stream_frames]
-    log(f"evaluation: {len(stream)} stream frames, {len(queries)} held-back queries, modes {', '.join(modes)}")
-    sets = run_budgets(stream, config, segmenter, modes, budgets, max_phases=max_phases, log=log)
+    folds = max(1, min(int(folds), query_every or 1))
     by_id = {i: img for i, _, img, _ in frames}
-    all_sets = {_key(b): [{m: [ids[p] for p in ph[m]] for m in modes} for ph in sets[b]] for b in budgets}
-    out: dict = {"modes": list(modes), "budgets": list(budgets), "base_count": len(sets["base_positions"]),
-                 "query_every": query_every, "sets": {k: v[0] for k, v in all_sets.items()}, "sets_all": all_sets}
-    needed = sorted({i for b in all_sets.values() for ph in b for m in modes for i in ph[m]})
-
-    def count(b):
-        return float(np.mean([len(ph[modes[0]]) for ph in all_sets[_key(b)]]))
-
-    if ocr:
-        log(f"OCR: tesseract on {len(needed)} distinct keyframes")
-        with ThreadPoolExecutor(max_workers=max(1, ocr_jobs)) as pool:
-            read = dict(zip(needed, pool.map(lambda i: read_words(by_id[i]), needed)))
-        rows = []
-        for b in budgets:
-            row = {"budget": b, "count": count(b), "phases": len(all_sets[_key(b)]), "modes": {}}
-            for m in modes:
-                row["modes"][m] = _mean_dicts([
+    read: dict[int, list[str]] = {}  # OCR of a frame is the same whichever fold selected it
+    fold_sets, fold_ocr, fold_hits, n_queries, base_counts = [], [], [], 0, []
+    vocab_words = None
+    for fold in range(folds):
+        queries, stream_frames = _fold_split(frames, query_every, fold)
+        stream = [(t, img, pose) for _, t, img, pose in stream_frames]
+        ids = [i for i, *_ in stream_frames]
+        log(f"evaluation fold {fold + 1}/{folds}: {len(stream)} stream frames, {len(queries)} held-back queries, "
+            f"modes {', '.join(modes)}")
+        sets = run_budgets(stream, config, segmenter, modes, budgets, max_phases=max_phases, log=log)
+        base_counts.append(len(sets["base_positions"]))
+        all_sets = {_key(b): [{m: [ids[p] for p in ph[m]] for m in modes} for ph in sets[b]] for b in budgets}
+        fold_sets.append(all_sets)
+        needed = sorted({i for b in all_sets.values() for ph in b for m in modes for i in ph[m]})
+        if ocr:
+            todo = [i for i in needed if i not in read]
+            log(f"OCR: tesseract on {len(todo)} keyframes ({len(needed) - len(todo)} read in an earlier fold)")
+            with ThreadPoolExecutor(max_workers=max(1, ocr_jobs)) as pool:
+                read.update(zip(todo, pool.map(lambda i: read_words(by_id[i]), todo)))
+            fold_ocr.append({
+                _key(b): {m: _mean_dicts([
                     text_metrics([read[i] for i in ph[m]], words,
                                  None if words_of is None else [words_of.get(i, []) for i in ph[m]])
-                    for ph in all_sets[_key(b)]])
-            rows.append(row)
-        out["ocr"] = {"modes": list(modes), "budgets": rows,
-                      "wordlist": list(words or []) if words_of is None else "per scene",
-                      "words_read": {str(i): read[i] for i in needed}}
+                    for ph in all_sets[_key(b)]]) for m in modes} for b in budgets})
+        if place and queries:
+            vocab_ids = ids[::5]
+            log(f"place: vocabulary from {len(vocab_ids)} stream frames, {len(queries)} queries")
+            vocab = OrbVocabulary().build([by_id[i] for i in vocab_ids])
+            vocab_words = vocab.k
+            vecs = {i: vocab.transform(by_id[i]) for i in needed}
+            qids = [q[0] for q in queries]
+            qv = np.stack([vocab.transform(q[2]) for q in queries])
+            n_queries += len(queries)
+            hits = {}  # budget -> mode -> k -> per-query hit rate over the phases
+            for b in budgets:
+                hits[_key(b)] = {}
+                for m in modes:
+                    per_phase = [retrieval_hits(qids, qv, ph[m], np.stack([vecs[i] for i in ph[m]]))
+                                 for ph in all_sets[_key(b)]]
+                    hits[_key(b)][m] = {k: np.mean([h[k] for h in per_phase], axis=0) for k in (1, 5)}
+            fold_hits.append(hits)
 
-    if place and queries:
-        vocab_ids = ids[::5]
-        log(f"place: vocabulary from {len(vocab_ids)} stream frames, {len(queries)} queries")
-        vocab = OrbVocabulary().build([by_id[i] for i in vocab_ids])
-        vecs = {i: vocab.transform(by_id[i]) for i in needed}
-        qids = [q[0] for q in queries]
-        qv = np.stack([vocab.transform(q[2]) for q in queries])
+    def count(b):
+        return float(np.mean([len(ph[modes[0]]) for fs in fold_sets for ph in fs[_key(b)]]))
+
+    def n_phases(b):
+        return len(fold_sets[0][_key(b)])
+
+    out: dict = {"modes": list(modes), "budgets": list(budgets), "base_count": base_counts[0],
+                 "base_count_folds": base_counts, "query_every": query_every, "folds": folds,
+                 "sets": {k: v[0] for k, v in fold_sets[0].items()}, "sets_all": fold_sets[0]}
+    if ocr:
         rows = []
         for b in budgets:
-            row = {"budget": b, "count": count(b), "phases": len(all_sets[_key(b)]), "modes": {}, "vs_base": {}}
-            per_query = {}  # mode -> k -> per-query hit rate over the phases
+            rows.append({"budget": b, "count": count(b), "phases": n_phases(b), "modes": {
+                m: _mean_dicts([fo[_key(b)][m] for fo in fold_ocr]) for m in modes}})
+        out["ocr"] = {"modes": list(modes), "budgets": rows,
+                      "wordlist": list(words or []) if words_of is None else "per scene",
+                      "words_read": {str(i): read[i] for i in sorted(read)}}
+    if fold_hits:
+        rows = []
+        for b in budgets:
+            row = {"budget": b, "count": count(b), "phases": n_phases(b), "modes": {}, "vs_base": {}}
+            pooled = {m: {k: np.concatenate([fh[_key(b)][m][k] for fh in fold_hits]) for k in (1, 5)}
+                      for m in modes}
             for m in modes:
-                hits = [retrieval_hits(qids, qv, ph[m], np.stack([vecs[i] for i in ph[m]]))
-                        for ph in all_sets[_key(b)]]
-                per_query[m] = {k: np.mean([h[k] for h in hits], axis=0) for k in (1, 5)}
-                row["modes"][m] = {f"top{k}": float(v.mean()) for k, v in per_query[m].items()}
-            if "base" in per_query:
+                row["modes"][m] = {f"top{k}": float(v.mean()) for k, v in pooled[m].items()}
+            if "base" in pooled:
                 # the paper's claim is "not worse than the base": paired over the same queries
                 for m in modes:
                     if m != "base":
-                        row["vs_base"][m] = {f"top{k}": paired_difference(per_query[m][k], per_query["base"][k])
+                        row["vs_base"][m] = {f"top{k}": paired_difference(pooled[m][k], pooled["base"][k])
                                              for k in (1, 5)}
             rows.append(row)
-        out["place"] = {"modes": list(modes), "budgets": rows, "queries": len(queries), "vocabulary_words": vocab.k}
+        out["place"] = {"modes": list(modes), "budgets": rows, "queries": n_queries, "folds": folds,
+                        "vocabulary_words": vocab_words}
     return out

@@ -62,6 +62,17 @@ def downscale(img: np.ndarray, width: int, height: int) -> np.ndarray:
     return cv2.resize(img, (width, height), interpolation=cv2.INTER_LINEAR)
 
 
+def layout(gray112: np.ndarray) -> np.ndarray:
+    """What a frame shows, blind to how well: its 112×112 grey copy at 28×28, zero mean, unit
+    variance. At 28×28 motion blur and sharpness barely register and the normalisation removes
+    exposure, so two frames of one view under different quality are close, and a cut, a new
+    object or a pan shows as distance."""
+    small = cv2.resize(gray112, (28, 28), interpolation=cv2.INTER_AREA).astype(np.float32)
+    small -= small.mean()
+    sd = float(small.std())
+    return small / sd if sd > 1e-3 else small
+
+
 @dataclass
 class SelectorConfig:
     mode: str = "full"
@@ -74,6 +85,9 @@ class SelectorConfig:
     track_width: int = 320  # tracking resolution (width; height keeps the aspect)
     border: float = 0.05  # border band for eq. 4, fraction of each side
     min_text_fraction: float = 0.0005  # less text than this (of the mask) counts as none
+    # Only frames that look more like the base keyframe than like the last selected one compete
+    # (see _admissible); False is the paper's window as written.
+    new_content_only: bool = True
 
     def validate(self) -> None:
         if self.mode not in MODES:
@@ -130,6 +144,7 @@ class _Entry:
     blur: float
     brightness: float
     half: np.ndarray | None = None  # the frame at half size, when push made one (the model may start from it)
+    layout: np.ndarray | None = None  # see layout(), for the new-content test
 
 
 class KeyframeSelector:
@@ -166,6 +181,7 @@ class KeyframeSelector:
         self._buffer: deque[_Entry] = deque(maxlen=cfg.max_window)
         self._pending: deque[tuple[int, str]] = deque()
         self._last_selected: int | None = None
+        self._last_layout: np.ndarray | None = None
         self._first: int | None = None
         self._index = -1
         self.frames = 0
@@ -224,7 +240,8 @@ class KeyframeSelector:
         bright = brightness_raw(q112)
         self._tock("brightness", s)
 
-        self._buffer.append(_Entry(idx, float(t), frame_bgr, pose, blur, bright, half))
+        self._buffer.append(_Entry(idx, float(t), frame_bgr, pose, blur, bright, half,
+                                   layout(g112) if cfg.new_content_only else None))
         if self.on_frame is not None:
             self.on_frame(
                 {"index": idx, "t": float(t), "blur": blur, "brightness": bright, "base": reason,
@@ -254,6 +271,7 @@ class KeyframeSelector:
             kf = self._select(win, reason)
             if kf is not None:
                 self._last_selected = kf.frame
+                self._last_layout = next((e.layout for e in self._buffer if e.index == kf.frame), None)
                 self.selected_count += 1
                 out.append(kf)
         return out
@@ -264,6 +282,8 @@ class KeyframeSelector:
         cands = [e for e in self._buffer if win.lo <= e.index <= win.hi]
         if not cands:
             return None  # cannot happen with the ring sized to max_window; kept for safety
+        if cfg.mode != "base" and cfg.new_content_only:
+            cands = self._admissible(cands, win.base)
         base_pos = next((i for i, e in enumerate(cands) if e.index == win.base), 0)
         n = len(cands)
         if cfg.mode == "base":
@@ -317,6 +337,23 @@ class KeyframeSelector:
             evaluated,
             next((c.image for c in cands if c.index == win.base), None),
         )
+
+    def _admissible(self, cands: list[_Entry], base: int) -> list[_Entry]:
+        """The candidates that show what made the base keyframe due, not what was already kept.
+
+        The V-SLAM asks for a keyframe because the view changed: the camera moved on, a car drove
+        in, the shot cut. Two thirds of the paper's window lie before the base keyframe, so after
+        an abrupt change its best-quality frame can come from before the change: a second copy of
+        the last keyframe's view. A frame competes only when its layout (:func:`layout`) is at
+        least as close to the base keyframe's as to the last selected keyframe's. After a gradual
+        change (a moving camera) nearly every frame passes; the base frame always does.
+        """
+        ref = self._last_layout
+        b = next((e.layout for e in cands if e.index == base), None)
+        if ref is None or b is None:
+            return cands
+        return [e for e in cands if e.index == base or e.layout is None
+                or float(np.abs(e.layout - b).sum()) <= float(np.abs(e.layout - ref).sum())]
 
     def _model_source(self, e: _Entry) -> np.ndarray:
         """The half-size copy when it still covers the model's input (area-resizing a quarter of

@@ -43,6 +43,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fps", type=float, help="frame rate (default: the video's, EuRoC's stamps, or 25)")
     p.add_argument("--max-window", type=int, default=30, help="frames held and cap on a candidate window")
     p.add_argument("--border", type=float, default=0.05, help="border band for the semantic score (fraction)")
+    p.add_argument("--paper-window", action="store_true",
+                   help="let every frame of the candidate window compete, as the paper does, also those "
+                        "that look more like the last selected keyframe than like the base one")
     p.add_argument("--threads", type=int, default=2, help="ONNX Runtime intra-op threads (spinning off)")
     p.add_argument("--realtime", action="store_true", help="deliver frames at the recording's own rate")
     p.add_argument("--limit", type=int, help="stop after this many frames")
@@ -52,6 +55,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--words", help="word list for text recall, e.g. 'BLACK LIVES MATTER' (or @file)")
     p.add_argument("--budgets", default="100,50,20", help="keyframe budgets in %% of the base count")
     p.add_argument("--query-every", type=int, default=10, help="eval: hold back every N-th frame as a place query")
+    p.add_argument("--folds", type=int, default=1,
+                   help="eval: repeat with this many disjoint held-back query sets (up to --query-every: "
+                        "every frame a query once) and pool them")
     p.add_argument("--no-ocr", action="store_true", help="eval: skip the Tesseract part")
     return p
 
@@ -106,6 +112,7 @@ def main(argv: list[str] | None = None) -> int:
     config = SelectorConfig(
         mode=args.mode, trigger=args.trigger, fps=rec.fps, max_window=args.max_window, border=args.border,
         visual=VisualTriggerConfig(max_frames=None), pose=PoseTriggerConfig(t_min=args.t_min, r_min=args.r_min),
+        new_content_only=not args.paper_window,
     )
     out = Path(args.out)
     try:
@@ -189,6 +196,7 @@ def main(argv: list[str] | None = None) -> int:
             do_ocr = False
         evaluation = evaluate_recording(
             keep, config, segmenter, budgets=budgets, words=words, query_every=args.query_every, ocr=do_ocr,
+            folds=args.folds,
             log=lambda m: print(m, file=sys.stderr),
         )
         (out / "eval.json").write_text(json.dumps(evaluation, indent=1))
