@@ -138,6 +138,12 @@ def main() -> int:
             for row in ev["ocr"]["budgets"]:
                 print(f"    {row['budget']:>4g}% n={row['count']:>5.1f}  " + "  ".join(
                     f"{m} {row['modes'][m]['mean_recall']:.3f} ({row['modes'][m]['set_recall']:.2f})" for m in modes))
+            print("  text, recall difference to base, paired by window, with 95 % bootstrap interval")
+            for row in ev["ocr"]["budgets"]:
+                print(f"    {row['budget']:>4g}%  " + "  ".join(
+                    f"{m} {d['mean_recall']['delta']:+.3f} [{d['mean_recall']['lo']:+.3f}, {d['mean_recall']['hi']:+.3f}]"
+                    + (" WORSE" if d['mean_recall']['hi'] < 0 else " BETTER" if d['mean_recall']['lo'] > 0 else "")
+                    for m, d in row.get("vs_base", {}).items()))
         if "place" in ev:
             print(f"  place, top-1 / top-5 of {ev['place']['queries']} held-back queries "
                   f"({ev['folds']} fold{'s' if ev['folds'] > 1 else ''} of every {q_every}th frame)")

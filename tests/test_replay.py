@@ -102,6 +102,15 @@ def test_bad_input_gives_one_line_error(tmp_path, capsys, argv_extra, message):
     assert main([str(tmp_path / "nothing-here"), "--out", str(tmp_path / "o"), "--mode", "base"]) == 2
 
 
+def test_keyframe_recall_per_frame():
+    from edge.evaluation.ocr import keyframe_recall
+
+    r = keyframe_recall([["BLACK", "LIVES"], [], ["MATTER", "XYZ"]], ["Black", "Lives", "Matter"])
+    assert r.tolist() == pytest.approx([2 / 3, 0.0, 1 / 3])
+    r = keyframe_recall([["EXIT"], ["EXIT"]], None, wordlists=[["exit"], []])
+    assert r[0] == 1.0 and np.isnan(r[1])
+
+
 def test_text_metrics():
     m = text_metrics([["BLACK", "LIVES", "MATTER"], ["BLACK", "LVES"], []], ["#Black", "Lives", "Matter"])
     assert m["mean_recall"] == pytest.approx((1 + 1 / 3 + 0) / 3)
@@ -177,6 +186,10 @@ def test_replay_eval_reads_words_at_equal_budgets(tmp_path):
     assert rows[50]["modes"]["quality"]["mean_recall"] > rows[50]["modes"]["base"]["mean_recall"]
     assert rows[50]["modes"]["quality"]["mean_recall"] >= rows[100]["modes"]["base"]["mean_recall"]
     assert {"top1", "top5"} <= set(ev["place"]["budgets"][0]["modes"]["quality"])
+    # One phase at 100 %: the window-paired difference is the difference of the two mean recalls.
+    d = rows[100]["vs_base"]["quality"]["mean_recall"]
+    gap = rows[100]["modes"]["quality"]["mean_recall"] - rows[100]["modes"]["base"]["mean_recall"]
+    assert d["delta"] == pytest.approx(gap) and d["lo"] <= d["delta"] <= d["hi"]
     assert "Evaluation" in (out / "report.html").read_text()
 
 

@@ -19,7 +19,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from edge.evaluation.ocr import read_words, text_metrics
+from edge.evaluation.ocr import keyframe_recall, read_words, text_metrics
 from edge.evaluation.place import OrbVocabulary, paired_difference, retrieval_hits
 from edge.keyframes import KeyframeSelector, SelectorConfig
 
@@ -133,6 +133,7 @@ def evaluate_recording(frames, config: SelectorConfig, segmenter, modes=("base",
     by_id = {i: img for i, _, img, _ in frames}
     read: dict[int, list[str]] = {}  # OCR of a frame is the same whichever fold selected it
     fold_sets, fold_ocr, fold_hits, n_queries, base_counts = [], [], [], 0, []
+    window_recall: dict = {}  # budget -> mode -> per-window recall, all phases and folds in one order
     vocab_words = None
     for fold in range(folds):
         queries, stream_frames = _fold_split(frames, query_every, fold)
@@ -155,6 +156,13 @@ def evaluate_recording(frames, config: SelectorConfig, segmenter, modes=("base",
                     text_metrics([read[i] for i in ph[m]], words,
                                  None if words_of is None else [words_of.get(i, []) for i in ph[m]])
                     for ph in all_sets[_key(b)]]) for m in modes} for b in budgets})
+            if words or words_of:
+                for b in budgets:
+                    for m in modes:
+                        window_recall.setdefault(_key(b), {}).setdefault(m, []).extend(np.concatenate([
+                            keyframe_recall([read[i] for i in ph[m]], words,
+                                            None if words_of is None else [words_of.get(i, []) for i in ph[m]])
+                            for ph in all_sets[_key(b)]]))
         if place and queries:
             vocab_ids = ids[::5]
             log(f"place: vocabulary from {len(vocab_ids)} stream frames, {len(queries)} queries")
@@ -185,8 +193,19 @@ def evaluate_recording(frames, config: SelectorConfig, segmenter, modes=("base",
     if ocr:
         rows = []
         for b in budgets:
-            rows.append({"budget": b, "count": count(b), "phases": n_phases(b), "modes": {
-                m: _mean_dicts([fo[_key(b)][m] for fo in fold_ocr]) for m in modes}})
+            row = {"budget": b, "count": count(b), "phases": n_phases(b), "modes": {
+                m: _mean_dicts([fo[_key(b)][m] for fo in fold_ocr]) for m in modes}, "vs_base": {}}
+            # Every mode picks one frame per base-keyframe window, so the sets pair up window by
+            # window: the interval says whether a recall gap is more than which frames got read.
+            wr = window_recall.get(_key(b), {})
+            if "base" in wr:
+                base_r = np.asarray(wr["base"])
+                for m in modes:
+                    if m != "base" and len(wr[m]) == len(base_r):
+                        r = np.asarray(wr[m])
+                        ok = ~(np.isnan(r) | np.isnan(base_r))
+                        row["vs_base"][m] = {"mean_recall": paired_difference(r[ok], base_r[ok])}
+            rows.append(row)
         out["ocr"] = {"modes": list(modes), "budgets": rows,
                       "wordlist": list(words or []) if words_of is None else "per scene",
                       "words_read": {str(i): read[i] for i in sorted(read)}}

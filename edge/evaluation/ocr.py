@@ -55,6 +55,20 @@ def read_words(image_bgr: np.ndarray, psm: int = 11, upscale: float = 2.0, timeo
     return [w for w in words if w]
 
 
+def keyframe_recall(words_per_frame: list[list[str]], wordlist: list[str] | None,
+                    wordlists: list[list[str]] | None = None) -> np.ndarray:
+    """Per keyframe, the fraction of its word list read exactly (NaN where the list is empty):
+    the terms of :func:`text_metrics`' ``mean_recall``, for paired comparisons between sets."""
+    if wordlists is None:
+        wordlists = [wordlist or []] * len(words_per_frame)
+    out = np.full(len(words_per_frame), np.nan)
+    for k, (ws, wl) in enumerate(zip(words_per_frame, wordlists)):
+        target = {normalise_word(w) for w in wl} - {""}
+        if target:
+            out[k] = len(target & set(ws)) / len(target)
+    return out
+
+
 def text_metrics(words_per_frame: list[list[str]], wordlist: list[str] | None,
                  wordlists: list[list[str]] | None = None) -> dict:
     """Metrics of one keyframe set.
