@@ -3,7 +3,8 @@
 Per frame (cheap, always): one downscale to the tracking resolution, the base trigger, and the raw
 quality scores on a 112×112 copy. The frame is kept in a ring of ``max_window`` frames.
 Per base keyframe (the paper's Fig. 2): once the last frame of its candidate window has arrived,
-quality is normalised over the window, the top Q = ⌈len/3⌉ frames go through the segmentation
+the frames that show the base keyframe's new content are kept (:meth:`KeyframeSelector._admissible`),
+quality is normalised over them, the top Q = ⌈len/3⌉ frames go through the segmentation
 model in one batch, and the best is selected.
 
 Modes (the paper's ablation, Fig. 6):
@@ -67,10 +68,9 @@ def layout(gray112: np.ndarray) -> np.ndarray:
     variance. At 28×28 motion blur and sharpness barely register and the normalisation removes
     exposure, so two frames of one view under different quality are close, and a cut, a new
     object or a pan shows as distance."""
-    small = cv2.resize(gray112, (28, 28), interpolation=cv2.INTER_AREA).astype(np.float32)
-    small -= small.mean()
-    sd = float(small.std())
-    return small / sd if sd > 1e-3 else small
+    small = cv2.resize(gray112, (28, 28), interpolation=cv2.INTER_AREA)
+    mean, sd = (float(v[0, 0]) for v in cv2.meanStdDev(small))
+    return (small.astype(np.float32) - mean) * (1.0 / sd if sd > 1e-3 else 1.0)
 
 
 @dataclass
@@ -232,6 +232,7 @@ class KeyframeSelector:
         gray = cv2.cvtColor(small, cv2.COLOR_BGR2GRAY)
         q112 = downscale(small, *QUALITY_SIZE)
         g112 = cv2.cvtColor(q112, cv2.COLOR_BGR2GRAY)
+        lay = layout(g112) if cfg.new_content_only else None
         s = self._tock("resize", s)
         reason = self.trigger.update(gray, t, pose)
         s = self._tock("trigger", s)
@@ -240,8 +241,7 @@ class KeyframeSelector:
         bright = brightness_raw(q112)
         self._tock("brightness", s)
 
-        self._buffer.append(_Entry(idx, float(t), frame_bgr, pose, blur, bright, half,
-                                   layout(g112) if cfg.new_content_only else None))
+        self._buffer.append(_Entry(idx, float(t), frame_bgr, pose, blur, bright, half, lay))
         if self.on_frame is not None:
             self.on_frame(
                 {"index": idx, "t": float(t), "blur": blur, "brightness": bright, "base": reason,
