@@ -98,6 +98,9 @@ def main() -> int:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--paper-window", action="store_true",
                     help="every window frame competes (the paper as written), not only those showing new content")
+    ap.add_argument("--random-control", action="store_true",
+                    help="add the control 'random': a random frame of each window quality competed over "
+                         "(what moving a keyframe costs, whatever frame it moves to)")
     ap.add_argument("--folds", type=int, default=0,
                     help="held-back query sets per recording (0: all without OCR, 3 with OCR)")
     ap.add_argument("--out", default=str(REPO / "bench" / "out" / "replay_eval.json"))
@@ -126,7 +129,8 @@ def main() -> int:
         t0 = time.time()
         do_ocr = (words or words_of) is not None and tesseract_available()
         folds = args.folds or (3 if do_ocr else q_every)
-        ev = evaluate_recording(frames, config, seg, budgets=budgets, words=words, words_of=words_of,
+        modes = ("base", "quality", "semantic", "full") + (("random",) if args.random_control else ())
+        ev = evaluate_recording(frames, config, seg, modes=modes, budgets=budgets, words=words, words_of=words_of,
                                 query_every=q_every, ocr=do_ocr, folds=folds, log=lambda m: None)
         results[name] = ev
         print(f"\n== {name}: {label}, {len(frames)} frames @ {fps:g} fps, {ev['base_count']} base keyframes in fold 0 "

@@ -244,3 +244,23 @@ def test_folds_hold_every_frame_back_once_and_pool_the_queries():
         d = row["vs_base"]["quality"]["top1"]
         assert d["lo"] <= d["delta"] <= d["hi"] and 0.0 <= row["modes"]["base"]["top1"] <= 1.0
     assert evaluate_recording(frames, cfg, None, folds=99, **kw)["folds"] == 4  # capped at query_every
+
+
+def test_random_control_draws_one_frame_from_each_quality_window():
+    from edge.evaluation.experiment import run_budgets
+    from edge.keyframes import SelectorConfig, VisualTriggerConfig
+
+    tex = texture(43, w=2400, h=200)
+    stream = [(i / 10.0, pan(tex, i, speed=6, w=200, h=150), None) for i in range(80)]
+    cfg = SelectorConfig(mode="quality", fps=10, max_window=12, visual=VisualTriggerConfig(max_frames=None))
+    got = run_budgets(stream, cfg, None, ["base", "quality", "random"], [100, 50], log=lambda m: None)
+    for b in (100, 50):
+        for sets in got[b]:
+            assert list(sets) == ["base", "quality", "random"]
+            assert len(sets["random"]) == len(sets["base"]) == len(sets["quality"])
+            # each random pick lies in the window of its base keyframe, as quality's pick does
+            for base, r, q in zip(sets["base"], sets["random"], sets["quality"]):
+                assert abs(r - base) <= 12 and abs(q - base) <= 12
+    assert any(s["random"] != s["quality"] for b in (100, 50) for s in got[b])
+    with pytest.raises(ValueError, match="add mode quality"):
+        run_budgets(stream, cfg, None, ["base", "random"], [100], log=lambda m: None)

@@ -71,7 +71,13 @@ def run_budgets(stream, config: SelectorConfig, segmenter, modes, budgets, max_p
     ``stream``: (t, img, pose) items. Each budget is evaluated on every phase of the thinning
     (at 20 %: base keyframes 0, 5, 10… then 1, 6, 11… and so on), so a sparse budget is judged on
     all the base keyframes rather than on one arbitrary fifth of them.
+
+    Mode ``random`` is a control, not a selection strategy: a uniformly random frame of each
+    window that ``quality`` competed over (so it needs ``quality``). Whatever a metric charges
+    ``random`` is the price of moving a keyframe at all, whichever frame it moves to.
     """
+    if "random" in modes and "quality" not in modes:
+        raise ValueError("the random control draws from the quality mode's windows: add mode quality")
     base_sel = KeyframeSelector(replace(config, mode="base"), None, profile=False)
     base_positions = []
     for t, img, pose in stream:
@@ -83,17 +89,30 @@ def run_budgets(stream, config: SelectorConfig, segmenter, modes, budgets, max_p
         for ph in range(phases(b, max_phases)):
             chosen = thin(base_positions, b, ph)
             sets = {}
+            competed: dict[int, list[int]] = {}  # quality's windows: base position -> frames scored
             for mode in modes:
                 if mode == "base":
                     sets[mode] = list(chosen)
                     continue
+                if mode == "random":
+                    continue
+                on_frame = None
+                if mode == "quality":
+                    def on_frame(r, competed=competed):
+                        if "window_of" in r:
+                            competed.setdefault(r["window_of"], []).append(r["index"])
                 sel = KeyframeSelector(replace(config, mode=mode), segmenter, profile=False,
-                                       trigger=ScriptedTrigger(chosen))
+                                       trigger=ScriptedTrigger(chosen), on_frame=on_frame)
                 got = []
                 for t, img, pose in stream:
                     got += [k.frame for k in sel.push(img, t, pose)]
                 got += [k.frame for k in sel.finish()]
                 sets[mode] = got
+            if "random" in modes:
+                rng = np.random.default_rng([int(b * 100), ph, len(stream)])
+                sets["random"] = [int(rng.choice(competed[w])) if w in competed else w
+                                  for w in sorted(competed) or chosen]
+                sets = {m: sets[m] for m in modes}
             result[b].append(sets)
             log(f"  budget {b:g}% phase {ph}: {len(chosen)} keyframes per mode")
     return result
@@ -128,7 +147,7 @@ def evaluate_recording(frames, config: SelectorConfig, segmenter, modes=("base",
     over each budget's thinning phases; ``count`` is the mean set size. ``sets`` holds fold 0's
     phase-0 keyframes, ``sets_all`` fold 0's phases.
     """
-    modes = [m for m in modes if m in ("base", "quality") or segmenter is not None]
+    modes = [m for m in modes if m in ("base", "quality", "random") or segmenter is not None]
     folds = max(1, min(int(folds), query_every or 1))
     by_id = {i: img for i, _, img, _ in frames}
     read: dict[int, list[str]] = {}  # OCR of a frame is the same whichever fold selected it
