@@ -107,7 +107,7 @@ class Keyframe:
     mode: str
     base_frame: int
     base_reason: str
-    window: tuple[int, int]  # inclusive frame range that competed
+    window: tuple[int, int]  # the candidate window, inclusive (the new-content rule may leave out some of it)
     sc_quality: float | None  # eq. 1, normalised in the window (None in base mode)
     sc_semantic: float | None  # eq. 4 (None when the frame did not go through the model)
     text_fraction: float | None
