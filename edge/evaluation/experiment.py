@@ -110,8 +110,7 @@ def run_budgets(stream, config: SelectorConfig, segmenter, modes, budgets, max_p
                 sets[mode] = got
             if "random" in modes:
                 rng = np.random.default_rng([int(b * 100), ph, len(stream)])
-                sets["random"] = [int(rng.choice(competed[w])) if w in competed else w
-                                  for w in sorted(competed) or chosen]
+                sets["random"] = [int(rng.choice(competed[w])) for w in sorted(competed)]
                 sets = {m: sets[m] for m in modes}
             result[b].append(sets)
             log(f"  budget {b:g}% phase {ph}: {len(chosen)} keyframes per mode")
