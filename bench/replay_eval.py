@@ -89,6 +89,17 @@ def icdar_pan(seed: int = 0, frames_per_scene: int = 40, view=(800, 450)):
     return frames, words_of
 
 
+def _print_vs_base(rows, metric: str, digits: int, mark_better: bool = False) -> None:
+    """One line per budget: each mode's difference to base on ``metric`` with its interval."""
+    for row in rows:
+        parts = []
+        for m, d in row.get("vs_base", {}).items():
+            v = d[metric]
+            tag = " WORSE" if v["hi"] < 0 else " BETTER" if mark_better and v["lo"] > 0 else ""
+            parts.append(f"{m} {v['delta']:+.{digits}f} [{v['lo']:+.{digits}f}, {v['hi']:+.{digits}f}]{tag}")
+        print(f"    {row['budget']:>4g}%  " + "  ".join(parts))
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--model", required=True)
@@ -143,11 +154,7 @@ def main() -> int:
                 print(f"    {row['budget']:>4g}% n={row['count']:>5.1f}  " + "  ".join(
                     f"{m} {row['modes'][m]['mean_recall']:.3f} ({row['modes'][m]['set_recall']:.2f})" for m in modes))
             print("  text, recall difference to base, paired by window, with 95 % bootstrap interval")
-            for row in ev["ocr"]["budgets"]:
-                print(f"    {row['budget']:>4g}%  " + "  ".join(
-                    f"{m} {d['mean_recall']['delta']:+.3f} [{d['mean_recall']['lo']:+.3f}, {d['mean_recall']['hi']:+.3f}]"
-                    + (" WORSE" if d['mean_recall']['hi'] < 0 else " BETTER" if d['mean_recall']['lo'] > 0 else "")
-                    for m, d in row.get("vs_base", {}).items()))
+            _print_vs_base(ev["ocr"]["budgets"], "mean_recall", 3, mark_better=True)
         if "place" in ev:
             print(f"  place, top-1 / top-5 of {ev['place']['queries']} held-back queries "
                   f"({ev['folds']} fold{'s' if ev['folds'] > 1 else ''} of every {q_every}th frame)")
@@ -155,10 +162,7 @@ def main() -> int:
                 print(f"    {row['budget']:>4g}% n={row['count']:>5.1f}  " + "  ".join(
                     f"{m} {row['modes'][m]['top1']:.2f}/{row['modes'][m]['top5']:.2f}" for m in modes))
             print("  place, top-1 difference to base with 95 % paired-bootstrap interval (worse only when all of it < 0)")
-            for row in ev["place"]["budgets"]:
-                print(f"    {row['budget']:>4g}%  " + "  ".join(
-                    f"{m} {d['top1']['delta']:+.2f} [{d['top1']['lo']:+.2f}, {d['top1']['hi']:+.2f}]"
-                    + (" WORSE" if d['top1']['hi'] < 0 else "") for m, d in row.get("vs_base", {}).items()))
+            _print_vs_base(ev["place"]["budgets"], "top1", 2)
         for b in budgets:
             sets = ev["sets"][f"{b:g}"]
             same = {m: len(set(sets[m]) & set(sets["base"])) for m in modes if m != "base"}

@@ -169,18 +169,18 @@ def evaluate_recording(frames, config: SelectorConfig, segmenter, modes=("base",
             log(f"OCR: tesseract on {len(todo)} keyframes ({len(needed) - len(todo)} read in an earlier fold)")
             with ThreadPoolExecutor(max_workers=max(1, ocr_jobs)) as pool:
                 read.update(zip(todo, pool.map(lambda i: read_words(by_id[i]), todo)))
+            def read_and_lists(ph_m):  # one keyframe set: words read, and the words to find on each
+                return ([read[i] for i in ph_m],
+                        words, None if words_of is None else [words_of.get(i, []) for i in ph_m])
+
             fold_ocr.append({
-                _key(b): {m: _mean_dicts([
-                    text_metrics([read[i] for i in ph[m]], words,
-                                 None if words_of is None else [words_of.get(i, []) for i in ph[m]])
-                    for ph in all_sets[_key(b)]]) for m in modes} for b in budgets})
+                _key(b): {m: _mean_dicts([text_metrics(*read_and_lists(ph[m])) for ph in all_sets[_key(b)]])
+                          for m in modes} for b in budgets})
             if words or words_of:
                 for b in budgets:
                     for m in modes:
-                        window_recall.setdefault(_key(b), {}).setdefault(m, []).extend(np.concatenate([
-                            keyframe_recall([read[i] for i in ph[m]], words,
-                                            None if words_of is None else [words_of.get(i, []) for i in ph[m]])
-                            for ph in all_sets[_key(b)]]))
+                        window_recall.setdefault(_key(b), {}).setdefault(m, []).extend(np.concatenate(
+                            [keyframe_recall(*read_and_lists(ph[m])) for ph in all_sets[_key(b)]]))
         if place and queries:
             vocab_ids = ids[::5]
             log(f"place: vocabulary from {len(vocab_ids)} stream frames, {len(queries)} queries")

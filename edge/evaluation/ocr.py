@@ -55,6 +55,10 @@ def read_words(image_bgr: np.ndarray, psm: int = 11, upscale: float = 2.0, timeo
     return [w for w in words if w]
 
 
+def _target(wordlist) -> frozenset[str]:
+    return frozenset(normalise_word(w) for w in wordlist) - {""}
+
+
 def keyframe_recall(words_per_frame: list[list[str]], wordlist: list[str] | None,
                     wordlists: list[list[str]] | None = None) -> np.ndarray:
     """Per keyframe, the fraction of its word list read exactly (NaN where the list is empty):
@@ -63,7 +67,7 @@ def keyframe_recall(words_per_frame: list[list[str]], wordlist: list[str] | None
         wordlists = [wordlist or []] * len(words_per_frame)
     out = np.full(len(words_per_frame), np.nan)
     for k, (ws, wl) in enumerate(zip(words_per_frame, wordlists)):
-        target = {normalise_word(w) for w in wl} - {""}
+        target = _target(wl)
         if target:
             out[k] = len(target & set(ws)) / len(target)
     return out
@@ -86,7 +90,7 @@ def text_metrics(words_per_frame: list[list[str]], wordlist: list[str] | None,
     if wordlists is None and wordlist:
         wordlists = [wordlist] * n
     if wordlists:
-        targets = [frozenset(normalise_word(w) for w in wl if normalise_word(w)) for wl in wordlists]
+        targets = [_target(wl) for wl in wordlists]
         per, hits, found, universe = [], [], set(), set()
         for ws, target in zip(words_per_frame, targets):
             if not target:
