@@ -156,6 +156,50 @@ def test_orb_vocabulary_recognises_places():
     assert hits == 4
 
 
+def test_geometric_check_verifies_the_same_place_and_rejects_another():
+    from edge.evaluation.place import GeometricCheck
+
+    tex = texture(25, w=1400, h=300)
+    other = texture(26, w=1400, h=300)
+    frames = {0: pan(tex, 0, speed=8, w=400, h=300), 1: pan(tex, 3, speed=8, w=400, h=300),  # 24 px further
+              2: pan(other, 0, speed=8, w=400, h=300), 3: np.full((300, 400, 3), 128, np.uint8)}
+    frames[1] = (frames[1].astype(np.float32) * 0.7).astype(np.uint8)  # and darker
+    extractor = OrbVocabulary(features=500, width=640)
+    calls = []
+
+    def features_of(i):
+        calls.append(i)
+        return extractor.features(frames[i])
+
+    check = GeometricCheck(features_of)
+    assert check.inliers(0, 1) >= 3 * check.min_inliers and check(1, 0)
+    assert check.inliers(0, 2) < check.min_inliers and not check(0, 2)
+    assert check.inliers(0, 3) == 0  # a blank frame has no features to match
+    n = len(calls)
+    assert check.inliers(1, 0) == check.inliers(0, 1) and len(calls) == n  # cached, either order
+
+
+def test_verified_label_credits_a_keyframe_of_the_same_place_whenever_it_was_taken():
+    from edge.evaluation.place import retrieval_hits
+
+    db_frames = [0, 10, 20, 30]
+    db = np.eye(4)
+    queries = np.array([[0, 0, 0, 1.0], [0, 0.9, 0, 1.0]])
+    seen = {(5, 30), (15, 10)}  # q5 was taken where keyframe 30 is (a revisit); q15 near keyframe 10
+    asked = []
+
+    def same_place(q, kf):
+        asked.append((q, kf))
+        return (q, kf) in seen
+
+    hits = retrieval_hits([5, 15], queries, db_frames, db, ks=(1, 2), same_place=same_place)
+    assert hits[1].tolist() == [True, False]  # q15's best match (30) fails the check, 10 is second
+    assert hits[2].tolist() == [True, True]
+    timed = retrieval_hits([5, 15], queries, db_frames, db, ks=(1, 2))
+    assert timed[1].tolist() == [False, False]  # by time, neither best match brackets its query
+    assert asked[0] == (5, 30) and (15, 10) in asked  # asked in rank order
+
+
 @pytest.mark.skipif(shutil.which("tesseract") is None, reason="tesseract-ocr not installed")
 def test_replay_eval_reads_words_at_equal_budgets(tmp_path):
     """A sign that is sharp in a few frames and blurred in the rest: quality selection reads it more."""
@@ -240,7 +284,10 @@ def test_folds_hold_every_frame_back_once_and_pool_the_queries():
     assert len(every["base_count_folds"]) == 4
     # Fold 0 is the single-fold protocol: same held-back frames, same keyframes.
     assert every["sets"] == one["sets"]
-    for row in every["place"]["budgets"]:
+    assert every["place_verified"]["queries"] == 80 and every["place_verified"]["label"] == "verified"
+    # Every query of a slow pan overlaps its neighbouring keyframes: the check passes them.
+    assert every["place_verified"]["budgets"][0]["modes"]["base"]["top5"] >= 0.9
+    for row in every["place"]["budgets"] + every["place_verified"]["budgets"]:
         d = row["vs_base"]["quality"]["top1"]
         assert d["lo"] <= d["delta"] <= d["hi"] and 0.0 <= row["modes"]["base"]["top1"] <= 1.0
     assert evaluate_recording(frames, cfg, None, folds=99, **kw)["folds"] == 4  # capped at query_every

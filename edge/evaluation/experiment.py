@@ -8,7 +8,10 @@
    keyframes, so all modes have the same number of keyframes at a budget. Each thinning phase is
    evaluated (at 20 %: 5 disjoint subsets) and the metrics averaged.
 4. Text: Tesseract on every keyframe; recall against a word list. Place: ORB bag-of-words
-   retrieval of the held-back queries against each keyframe set.
+   retrieval of the held-back queries against each keyframe set, scored with two labels
+   (edge/evaluation/place.py): ``place`` counts a retrieved keyframe right when it brackets the
+   query in time; ``place_verified`` when it passes a V-SLAM's geometric check against the query
+   (relocalisation), whenever it was taken.
 """
 
 from __future__ import annotations
@@ -20,7 +23,7 @@ from dataclasses import replace
 import numpy as np
 
 from edge.evaluation.ocr import keyframe_recall, read_words, text_metrics
-from edge.evaluation.place import OrbVocabulary, paired_difference, retrieval_hits
+from edge.evaluation.place import GeometricCheck, OrbVocabulary, paired_difference, retrieval_hits
 from edge.keyframes import KeyframeSelector, SelectorConfig
 
 __all__ = ["ScriptedTrigger", "run_budgets", "evaluate_recording"]
@@ -134,7 +137,7 @@ def _fold_split(frames, query_every: int, fold: int):
 def evaluate_recording(frames, config: SelectorConfig, segmenter, modes=("base", "quality", "semantic", "full"),
                        budgets=(100, 50, 20), words=None, query_every=10, ocr=True, place=True,
                        ocr_jobs=2, max_phases: int = 5, words_of: dict[int, list[str]] | None = None,
-                       folds: int = 1, log=print) -> dict:
+                       folds: int = 1, verify: bool = True, log=print) -> dict:
     """``frames``: list of (index, t, BGR image, pose). Returns the metrics as a JSON-able dict.
 
     ``words_of`` (frame index → word list) replaces ``words`` where each scene has its own text.
@@ -144,13 +147,25 @@ def evaluate_recording(frames, config: SelectorConfig, segmenter, modes=("base",
     points; with all folds every frame is a query once, and the per-query hits of all folds are
     pooled for the top-k figures and the paired interval. Text metrics are means over folds and
     over each budget's thinning phases; ``count`` is the mean set size. ``sets`` holds fold 0's
-    phase-0 keyframes, ``sets_all`` fold 0's phases.
+    phase-0 keyframes, ``sets_all`` fold 0's phases. ``verify``: also score place with the
+    geometric check (``place_verified``).
     """
     modes = [m for m in modes if m in ("base", "quality", "random") or segmenter is not None]
     folds = max(1, min(int(folds), query_every or 1))
     by_id = {i: img for i, _, img, _ in frames}
     read: dict[int, list[str]] = {}  # OCR of a frame is the same whichever fold selected it
-    fold_sets, fold_ocr, fold_hits, n_queries, base_counts = [], [], [], 0, []
+    fold_sets, fold_ocr, n_queries, base_counts = [], [], 0, []
+    labels = ("time", "verified") if verify else ("time",)
+    fold_hits: dict[str, list] = {label: [] for label in labels}
+    features: dict[int, tuple] = {}  # ORB of a frame, whichever fold needs it
+    extractor = OrbVocabulary()  # each fold's vocabulary has these ORB settings too
+
+    def features_of(i):
+        if i not in features:
+            features[i] = extractor.features(by_id[i])
+        return features[i]
+
+    check = GeometricCheck(features_of)
     window_recall: dict = {}  # budget -> mode -> per-window recall, all phases and folds in one order
     vocab_words = None
     for fold in range(folds):
@@ -186,18 +201,21 @@ def evaluate_recording(frames, config: SelectorConfig, segmenter, modes=("base",
             log(f"place: vocabulary from {len(vocab_ids)} stream frames, {len(queries)} queries")
             vocab = OrbVocabulary().build([by_id[i] for i in vocab_ids])
             vocab_words = vocab.k
-            vecs = {i: vocab.transform(by_id[i]) for i in needed}
+            vecs = {i: vocab.vector(features_of(i)[1]) for i in needed}
             qids = [q[0] for q in queries]
-            qv = np.stack([vocab.transform(q[2]) for q in queries])
+            qv = np.stack([vocab.vector(features_of(i)[1]) for i in qids])
             n_queries += len(queries)
-            hits = {}  # budget -> mode -> k -> per-query hit rate over the phases
-            for b in budgets:
-                hits[_key(b)] = {}
-                for m in modes:
-                    per_phase = [retrieval_hits(qids, qv, ph[m], np.stack([vecs[i] for i in ph[m]]))
-                                 for ph in all_sets[_key(b)]]
-                    hits[_key(b)][m] = {k: np.mean([h[k] for h in per_phase], axis=0) for k in (1, 5)}
-            fold_hits.append(hits)
+            for label in labels:
+                same_place = check if label == "verified" else None
+                hits = {}  # budget -> mode -> k -> per-query hit rate over the phases
+                for b in budgets:
+                    hits[_key(b)] = {}
+                    for m in modes:
+                        per_phase = [retrieval_hits(qids, qv, ph[m], np.stack([vecs[i] for i in ph[m]]),
+                                                    same_place=same_place)
+                                     for ph in all_sets[_key(b)]]
+                        hits[_key(b)][m] = {k: np.mean([h[k] for h in per_phase], axis=0) for k in (1, 5)}
+                fold_hits[label].append(hits)
 
     def count(b):
         return float(np.mean([len(ph[modes[0]]) for fs in fold_sets for ph in fs[_key(b)]]))
@@ -227,11 +245,13 @@ def evaluate_recording(frames, config: SelectorConfig, segmenter, modes=("base",
         out["ocr"] = {"modes": list(modes), "budgets": rows,
                       "wordlist": list(words or []) if words_of is None else "per scene",
                       "words_read": {str(i): read[i] for i in sorted(read)}}
-    if fold_hits:
+    for label in labels:
+        if not fold_hits[label]:
+            continue
         rows = []
         for b in budgets:
             row = {"budget": b, "count": count(b), "phases": n_phases(b), "modes": {}, "vs_base": {}}
-            pooled = {m: {k: np.concatenate([fh[_key(b)][m][k] for fh in fold_hits]) for k in (1, 5)}
+            pooled = {m: {k: np.concatenate([fh[_key(b)][m][k] for fh in fold_hits[label]]) for k in (1, 5)}
                       for m in modes}
             for m in modes:
                 row["modes"][m] = {f"top{k}": float(v.mean()) for k, v in pooled[m].items()}
@@ -242,6 +262,9 @@ def evaluate_recording(frames, config: SelectorConfig, segmenter, modes=("base",
                         row["vs_base"][m] = {f"top{k}": paired_difference(pooled[m][k], pooled["base"][k])
                                              for k in (1, 5)}
             rows.append(row)
-        out["place"] = {"modes": list(modes), "budgets": rows, "queries": n_queries, "folds": folds,
-                        "vocabulary_words": vocab_words}
+        block = {"label": label, "modes": list(modes), "budgets": rows, "queries": n_queries, "folds": folds,
+                 "vocabulary_words": vocab_words}
+        if label == "verified":
+            block["min_inliers"] = check.min_inliers
+        out["place" if label == "time" else "place_verified"] = block
     return out

@@ -6,6 +6,11 @@ assigning a descriptor to its word is a Hamming nearest-neighbour search, as in 
 TF-IDF-weighted, L2-normalised word histograms compared by cosine similarity. DBoW2 uses a tree
 of such vocabularies and an L1 score; a flat vocabulary of a few hundred words is plenty for the
 few hundred keyframes of one recording.
+
+Two labels say whether a retrieved keyframe recognised the query's place. ``time`` (no ground
+truth needed): the keyframes bracketing the query in time. ``verified`` (relocalisation, as a
+V-SLAM closes a loop): the keyframe's ORB matches with the query fit one epipolar geometry with
+at least ``min_inliers`` RANSAC inliers (:class:`GeometricCheck`), whenever it was taken.
 """
 
 from __future__ import annotations
@@ -13,16 +18,19 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-__all__ = ["OrbVocabulary", "retrieval_accuracy"]
+__all__ = ["OrbVocabulary", "GeometricCheck", "retrieval_hits", "retrieval_accuracy"]
 
 
-def _orb_descriptors(orb, image_bgr: np.ndarray, width: int) -> np.ndarray:
+def _orb_features(orb, image_bgr: np.ndarray, width: int) -> tuple[np.ndarray, np.ndarray]:
+    """(keypoint positions (n, 2) float32, descriptors (n, 32) uint8) at ``width`` pixels wide at most."""
     gray = cv2.cvtColor(image_bgr, cv2.COLOR_BGR2GRAY) if image_bgr.ndim == 3 else image_bgr
     if gray.shape[1] > width:
         gray = cv2.resize(gray, (width, int(round(gray.shape[0] * width / gray.shape[1]))),
                           interpolation=cv2.INTER_AREA)
-    _, des = orb.detectAndCompute(gray, None)
-    return np.zeros((0, 32), np.uint8) if des is None else des
+    kps, des = orb.detectAndCompute(gray, None)
+    if des is None:
+        return np.zeros((0, 2), np.float32), np.zeros((0, 32), np.uint8)
+    return np.float32([k.pt for k in kps]).reshape(-1, 2), des
 
 
 class OrbVocabulary:
@@ -35,8 +43,12 @@ class OrbVocabulary:
         self.idf: np.ndarray | None = None
         self._matcher = cv2.BFMatcher(cv2.NORM_HAMMING)
 
+    def features(self, image_bgr: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(keypoint positions, descriptors): what :meth:`vector` and :class:`GeometricCheck` take."""
+        return _orb_features(self._orb, image_bgr, self.width)
+
     def descriptors(self, image_bgr: np.ndarray) -> np.ndarray:
-        return _orb_descriptors(self._orb, image_bgr, self.width)
+        return self.features(image_bgr)[1]
 
     def build(self, images: list[np.ndarray], max_descriptors: int = 40000) -> "OrbVocabulary":
         des = [self.descriptors(im) for im in images]
@@ -63,9 +75,12 @@ class OrbVocabulary:
         return np.array([m.trainIdx for m in self._matcher.match(des, self.centres)], dtype=int)
 
     def transform(self, image_bgr: np.ndarray) -> np.ndarray:
+        return self.vector(self.descriptors(image_bgr))
+
+    def vector(self, des: np.ndarray) -> np.ndarray:
+        """The TF-IDF word histogram (unit length) of one image's descriptors."""
         if self.centres is None:
             raise RuntimeError("vocabulary not built")
-        des = self.descriptors(image_bgr)
         v = np.zeros(self.k)
         if len(des):
             np.add.at(v, self._assign(des), 1.0)
@@ -74,13 +89,58 @@ class OrbVocabulary:
         return v / n if n > 0 else v
 
 
+class GeometricCheck:
+    """Whether two frames see the same place, checked as a V-SLAM checks a loop candidate.
+
+    ORB matches that pass Lowe's ratio test (0.8) must fit one fundamental matrix (RANSAC, 1 px at
+    the features' scale) with at least ``min_inliers`` inliers. Measured on the shared recordings
+    (500 features at 640 px): frames 1–10 apart share 25–300 inliers, unrelated frames 0–8 (90th
+    percentile), so the default of 20 separates them. ``features_of(frame) -> (points, descriptors)``;
+    inlier counts are cached per pair (the same query meets the same keyframe in many sets).
+    """
+
+    def __init__(self, features_of, min_inliers: int = 20, ratio: float = 0.8):
+        self.features_of = features_of
+        self.min_inliers = min_inliers
+        self.ratio = ratio
+        self._matcher = cv2.BFMatcher(cv2.NORM_HAMMING)
+        self._inliers: dict[tuple[int, int], int] = {}
+
+    def inliers(self, a: int, b: int) -> int:
+        key = (a, b) if a <= b else (b, a)
+        if key not in self._inliers:
+            self._inliers[key] = self._count(*key)
+        return self._inliers[key]
+
+    def _count(self, a: int, b: int) -> int:
+        (pa, da), (pb, db) = self.features_of(a), self.features_of(b)
+        if len(da) < 8 or len(db) < 8:
+            return 0
+        good = [m[0] for m in self._matcher.knnMatch(da, db, k=2)
+                if len(m) == 2 and m[0].distance < self.ratio * m[1].distance]
+        if len(good) < 8:  # the fewest a fundamental matrix can be fitted to
+            return 0
+        src = pa[[m.queryIdx for m in good]]
+        dst = pb[[m.trainIdx for m in good]]
+        try:
+            _, mask = cv2.findFundamentalMat(src, dst, cv2.FM_RANSAC, 1.0, 0.999)
+        except cv2.error:  # degenerate match sets (all points on a line) have no fundamental matrix
+            return 0
+        return 0 if mask is None else int(mask.sum())
+
+    def __call__(self, a: int, b: int) -> bool:
+        return self.inliers(a, b) >= self.min_inliers
+
+
 def retrieval_hits(query_frames: list[int], query_vecs: np.ndarray, db_frames: list[int],
-                   db_vecs: np.ndarray, ks=(1, 5)) -> dict[int, np.ndarray]:
+                   db_vecs: np.ndarray, ks=(1, 5), same_place=None) -> dict[int, np.ndarray]:
     """Per query, whether it was recognised within its top k (bool array per k).
 
-    A query is recognised when one of its k best matches is a keyframe bracketing it in time (the
-    last keyframe at or before it, or the first after it): the keyframes that cover the place the
-    query was taken at. Without ground-truth poses, time is the place label.
+    ``same_place`` None (the ``time`` label): a query is recognised when one of its k best matches
+    is a keyframe bracketing it in time (the last keyframe at or before it, or the first after
+    it), the keyframes that cover the place the query was taken at. A callable
+    ``same_place(query_frame, keyframe_frame) -> bool`` (e.g. a :class:`GeometricCheck`, the
+    ``verified`` label) decides instead, asked in rank order until one of the k best says yes.
     """
     db_frames = np.asarray(db_frames)
     order = np.argsort(db_frames)
@@ -88,11 +148,16 @@ def retrieval_hits(query_frames: list[int], query_vecs: np.ndarray, db_frames: l
     sims = np.asarray(query_vecs) @ db_vecs.T
     hits = {k: np.zeros(len(query_frames), bool) for k in ks}
     for qi, qf in enumerate(query_frames):
-        pos = int(np.searchsorted(db_frames, qf))
-        good = {p for p in (pos - 1, pos) if 0 <= p < len(db_frames)}
         ranked = np.argsort(-sims[qi], kind="stable")
+        if same_place is None:
+            pos = int(np.searchsorted(db_frames, qf))
+            good = {p for p in (pos - 1, pos) if 0 <= p < len(db_frames)}
+            first = next((r for r, p in enumerate(ranked) if int(p) in good), len(ranked))
+        else:
+            first = next((r for r, p in enumerate(ranked[:max(ks)]) if same_place(qf, int(db_frames[p]))),
+                         len(ranked))
         for k in ks:
-            hits[k][qi] = bool(good & set(ranked[:k].tolist()))
+            hits[k][qi] = first < k
     return hits
 
 

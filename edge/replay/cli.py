@@ -230,17 +230,18 @@ def _print_eval(ev: dict) -> None:
         for row in ev["ocr"]["budgets"]:
             print(f"  {row['budget']:>5g}% {row['count']:>5.1f}  " + "  ".join(
                 f"{row['modes'][m][metric]:8.3f}" for m in modes))
-    if "place" in ev:
-        print("place (top-1 / top-5):  budget  n  " + "  ".join(f"{m:>11}" for m in modes))
-        for row in ev["place"]["budgets"]:
+    for key, label in (("place", "place"), ("place_verified", "place, verified")):
+        if key not in ev:
+            continue
+        print(f"{label} (top-1 / top-5):  budget  n  " + "  ".join(f"{m:>11}" for m in modes))
+        for row in ev[key]["budgets"]:
             print(f"  {row['budget']:>5g}% {row['count']:>5.1f}  " + "  ".join(
                 f"{row['modes'][m]['top1']:.2f}/{row['modes'][m]['top5']:.2f}" for m in modes))
-        print("place top-1 vs base (95 % paired-bootstrap interval):")
-        for row in ev["place"]["budgets"]:
+        print(f"{label} top-1 vs base (95 % paired-bootstrap interval):")
+        for row in ev[key]["budgets"]:
             print(f"  {row['budget']:>5g}%  " + "  ".join(
                 f"{m} {d['top1']['delta']:+.2f} [{d['top1']['lo']:+.2f}, {d['top1']['hi']:+.2f}]"
                 + (" worse" if d["top1"]["hi"] < 0 else "") for m, d in row.get("vs_base", {}).items()))
-
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -165,8 +165,11 @@ def _eval_tables(ev: dict) -> str:
                 for b in ocr["budgets"]
             )
             out.append(f"<h3>Text: {label}</h3><table>{head}{body}</table>")
-    if "place" in ev:
-        pl = ev["place"]
+    for key, label in (("place", "a keyframe bracketing the query in time"),
+                       ("place_verified", "a keyframe passing the geometric check")):
+        if key not in ev:
+            continue
+        pl = ev[key]
         head = "<tr><th>budget</th><th>keyframes</th>" + "".join(
             f"<th>{m} top-1</th><th>{m} top-5</th>" for m in pl["modes"]) + "</tr>"
         body = "".join(
@@ -174,5 +177,6 @@ def _eval_tables(ev: dict) -> str:
             + "".join(f"<td>{b['modes'][m]['top1']:.3f}</td><td>{b['modes'][m]['top5']:.3f}</td>" for m in pl["modes"])
             + "</tr>" for b in pl["budgets"]
         )
-        out.append(f"<h3>Place recognition ({pl['queries']} held-back queries)</h3><table>{head}{body}</table>")
+        out.append(f"<h3>Place recognition ({pl['queries']} held-back queries; right = {label})</h3>"
+                   f"<table>{head}{body}</table>")
     return "\n".join(out)
