@@ -3,8 +3,8 @@
     python bench/replay_eval.py --model M.onnx [--only text,euroc,motion,hover] [--folds N] [--out bench/out/replay_eval.json]
 
 Per recording: words Tesseract reads on the keyframes (recall of a word list where the recording
-has known text) and ORB bag-of-words place recognition of held-back query frames, at 100 / 50 /
-20 % of the base keyframe count. Protocol: edge/evaluation/experiment.py and docs/keyframes.md.
+has known text) and ORB bag-of-words place recognition of held-back query frames (scored with the
+time label and with the geometric check), at 100 / 50 / 20 % of the base keyframe count. Protocol: edge/evaluation/experiment.py and docs/keyframes.md.
 ``--folds``: how many disjoint held-back query sets per recording (default: all of them, i.e.
 every frame is a query once, where no OCR runs; 3 where it does, OCR being most of the time).
 """
@@ -109,6 +109,8 @@ def main() -> int:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--paper-window", action="store_true",
                     help="every window frame competes (the paper as written), not only those showing new content")
+    ap.add_argument("--brightness", default="eq3", choices=("eq3", "exposure"),
+                    help="sc_BR: eq3 (the paper's formula) or exposure (mean lightness only)")
     ap.add_argument("--random-control", action="store_true",
                     help="add the control 'random': a random frame of each window quality competed over "
                          "(what moving a keyframe costs, whatever frame it moves to)")
@@ -136,7 +138,8 @@ def main() -> int:
             frames = [(i, t, img, None) for i, t, img in rec.frames()]
             fps, label = rec.fps, path.name
         config = SelectorConfig(mode="full", fps=fps, max_window=args.max_window,
-                                visual=VisualTriggerConfig(max_frames=None), new_content_only=not args.paper_window)
+                                visual=VisualTriggerConfig(max_frames=None), new_content_only=not args.paper_window,
+                                brightness=args.brightness)
         t0 = time.time()
         do_ocr = (words or words_of) is not None and tesseract_available()
         folds = args.folds or (3 if do_ocr else q_every)
@@ -155,14 +158,17 @@ def main() -> int:
                     f"{m} {row['modes'][m]['mean_recall']:.3f} ({row['modes'][m]['set_recall']:.2f})" for m in modes))
             print("  text, recall difference to base, paired by window, with 95 % bootstrap interval")
             _print_vs_base(ev["ocr"]["budgets"], "mean_recall", 3, mark_better=True)
-        if "place" in ev:
-            print(f"  place, top-1 / top-5 of {ev['place']['queries']} held-back queries "
+        for key, what in (("place", "place (time label: a bracketing keyframe)"),
+                          ("place_verified", "place (verified: a keyframe passing the geometric check)")):
+            if key not in ev:
+                continue
+            print(f"  {what}, top-1 / top-5 of {ev[key]['queries']} held-back queries "
                   f"({ev['folds']} fold{'s' if ev['folds'] > 1 else ''} of every {q_every}th frame)")
-            for row in ev["place"]["budgets"]:
+            for row in ev[key]["budgets"]:
                 print(f"    {row['budget']:>4g}% n={row['count']:>5.1f}  " + "  ".join(
                     f"{m} {row['modes'][m]['top1']:.2f}/{row['modes'][m]['top5']:.2f}" for m in modes))
-            print("  place, top-1 difference to base with 95 % paired-bootstrap interval (worse only when all of it < 0)")
-            _print_vs_base(ev["place"]["budgets"], "top1", 2)
+            print("  top-1 difference to base with 95 % paired-bootstrap interval (worse only when all of it < 0)")
+            _print_vs_base(ev[key]["budgets"], "top1", 2, mark_better=True)
         for b in budgets:
             sets = ev["sets"][f"{b:g}"]
             same = {m: len(set(sets[m]) & set(sets["base"])) for m in modes if m != "base"}

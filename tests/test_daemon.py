@@ -80,6 +80,7 @@ def test_defaults_run_without_a_file():
     ("[mavlink]\nconnection = 'udp:1.2.3.4'\n", "[mavlink] connection"),
     ("[mavlink.rates]\nATTITUDE_QUAT = 10\n", "unknown message 'ATTITUDE_QUAT'"),
     ("[selection]\nmode = 'best'\n", "[selection] mode must be one of base, quality, semantic, full"),
+    ("[selection]\nbrightness = 'contrast'\n", "[selection] brightness must be one of eq3, exposure"),
     ("[service]\ncpus = [999]\n", "cpus [999] do not exist"),
     ("[outbox]\nmax_bytes = -1\n", "[outbox] outbox.max_bytes"),
     ("[camera]\nsource = 3\nrate = 'fast'\n", "only for video files"),

@@ -69,6 +69,32 @@ def test_quality_prefers_sharp_and_well_exposed_frames():
     assert q[0] == pytest.approx(1.0) and q[1] < 0.2
 
 
+@pytest.mark.parametrize("brightness", ["eq3", "exposure"])
+def test_both_brightness_scores_mark_down_over_and_under_exposure(brightness):
+    frame = texture(1)[:120, :160]
+    over = np.clip(frame.astype(int) + 120, 0, 255).astype(np.uint8)
+    under = (frame * 0.25).astype(np.uint8)
+    _, br = quality_raw(frame, brightness)
+    assert br > quality_raw(over, brightness)[1] and br > quality_raw(under, brightness)[1]
+
+
+def test_exposure_score_does_not_prefer_a_washed_out_frame():
+    """eq. 3's mean (L − mid)² holds the frame's contrast too: a flat copy of the same, equally
+    exposed view beats the crisp one. The exposure score ranks them alike and still marks down
+    a darker copy."""
+    rng = np.random.default_rng(3)
+    crisp = np.where(rng.random((112, 112)) < 0.5, 60, 195).astype(np.uint8)  # mean L at mid, high contrast
+    flat = ((crisp.astype(np.float32) - 127.5) * 0.3 + 127.5).astype(np.uint8)  # same mean, 30 % contrast
+    dark = (crisp * 0.6).astype(np.uint8)
+    eq3 = [quality_raw(f, "eq3")[1] for f in (crisp, flat)]
+    assert eq3[1] > 2 * eq3[0]  # the paper's formula prefers the washed-out copy
+    crisp_e, flat_e, dark_e = (quality_raw(f, "exposure")[1] for f in (crisp, flat, dark))
+    assert flat_e == pytest.approx(crisp_e, rel=0.05)  # L is not linear in grey: means differ a little
+    assert dark_e < 0.8 * crisp_e
+    with pytest.raises(ValueError, match="brightness"):
+        KeyframeSelector(SelectorConfig(mode="quality", brightness="contrast"), None)
+
+
 def test_semantic_score_penalises_text_on_the_border():
     masks = np.zeros((3, 64, 128), bool)
     masks[0, 20:40, 40:80] = True  # 800 px, inside

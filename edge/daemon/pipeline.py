@@ -145,7 +145,7 @@ class Daemon:
             visual=VisualTriggerConfig(max_frames=None),
             pose=PoseTriggerConfig(t_min=sel["t_min"], r_min=sel["r_min"], min_interval_s=sel["min_interval_s"]),
             visual_fallback=True, max_window=sel["max_window"], track_width=sel["track_width"],
-            new_content_only=sel["new_content_only"],
+            new_content_only=sel["new_content_only"], brightness=sel["brightness"],
         )
         try:
             return KeyframeSelector(cfg, segmenter if sel["mode"] in ("semantic", "full") else None, profile=False)

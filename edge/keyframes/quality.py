@@ -2,7 +2,8 @@
 
 sc_BL (eq. 2) is the energy of the Laplacian: sharp frames have strong second derivatives.
 sc_BR (eq. 3) is 1 / Σ (L − mid)², L being LAB lightness: the further pixels sit from mid-scale
-(over- or under-exposed), the lower the score. Both are raw per frame; :func:`normalise_in_window`
+(over- or under-exposed), the lower the score; ``brightness="exposure"`` scores the mean lightness
+only (see :func:`brightness_raw`). Both are raw per frame; :func:`normalise_in_window`
 divides each by its maximum over the candidate window and multiplies them (eq. 1).
 
 Means are used instead of sums: with a fixed 112×112 size they differ by a constant that the
@@ -14,10 +15,14 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-__all__ = ["QUALITY_SIZE", "quality_raw", "normalise_in_window"]
+__all__ = ["QUALITY_SIZE", "BRIGHTNESS_SCORES", "quality_raw", "normalise_in_window"]
 
 QUALITY_SIZE = (112, 112)
 _MID_L = 127.5  # OpenCV's 8-bit LAB stores L·255/100, so mid-scale is 127.5
+# The spread eq. 3's contrast term is replaced by in "exposure": a quarter of mid-scale, about the
+# lightness standard deviation of an ordinary frame (10–49 on the shared recordings).
+_REF_SPREAD_L = _MID_L / 4
+BRIGHTNESS_SCORES = ("eq3", "exposure")
 
 
 def blur_raw(gray112: np.ndarray) -> float:
@@ -25,21 +30,30 @@ def blur_raw(gray112: np.ndarray) -> float:
     return float(np.mean(lap * lap))
 
 
-def brightness_raw(bgr112: np.ndarray) -> float:
-    lum = cv2.cvtColor(bgr112, cv2.COLOR_BGR2LAB)[:, :, 0].astype(np.float32)
-    lum -= _MID_L
+def brightness_raw(bgr112: np.ndarray, score: str = "eq3") -> float:
+    """sc_BR of a 112×112 frame. ``eq3``: 1 / mean (L − mid)², the paper's formula. ``exposure``:
+    1 / ((mean L − mid)² + (mid/4)²), the paper's wording ("based on the total luminance").
+
+    mean (L − mid)² = (mean L − mid)² + var L, so eq. 3 also marks contrast down: of two frames
+    exposed alike, the flatter, washed-out one wins. ``exposure`` keeps the first term and puts a
+    fixed spread in place of the frame's own, so exposure alone is scored, on eq. 3's scale."""
+    lum = cv2.cvtColor(bgr112, cv2.COLOR_BGR2LAB)[:, :, 0]
+    if score == "exposure":
+        off = float(np.mean(lum)) - _MID_L
+        return 1.0 / (off * off + _REF_SPREAD_L * _REF_SPREAD_L)
+    lum = lum.astype(np.float32) - _MID_L
     # +1 keeps a perfectly mid-grey frame finite; it is 1/16000 of the worst case, so ranks do not change.
     return 1.0 / (1.0 + float(np.mean(lum * lum)))
 
 
-def quality_raw(bgr: np.ndarray) -> tuple[float, float]:
+def quality_raw(bgr: np.ndarray, brightness: str = "eq3") -> tuple[float, float]:
     """(sc_BL, sc_BR) of a BGR (or grey) frame of any size; resized to 112×112 here when needed."""
     if bgr.ndim == 2:
         bgr = cv2.cvtColor(bgr, cv2.COLOR_GRAY2BGR)
     if (bgr.shape[1], bgr.shape[0]) != QUALITY_SIZE:
         bgr = cv2.resize(bgr, QUALITY_SIZE, interpolation=cv2.INTER_AREA)
     gray = cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY)
-    return blur_raw(gray), brightness_raw(bgr)
+    return blur_raw(gray), brightness_raw(bgr, brightness)
 
 
 def normalise_in_window(blur: np.ndarray, bright: np.ndarray) -> np.ndarray:

@@ -33,7 +33,7 @@ from typing import Callable
 import cv2
 import numpy as np
 
-from edge.keyframes.quality import QUALITY_SIZE, blur_raw, brightness_raw, normalise_in_window
+from edge.keyframes.quality import BRIGHTNESS_SCORES, QUALITY_SIZE, blur_raw, brightness_raw, normalise_in_window
 from edge.keyframes.semantic import semantic_scores
 from edge.keyframes.triggers import BaseTrigger, PoseTriggerConfig, VisualTriggerConfig
 from edge.keyframes.window import Window, candidate_window, max_after
@@ -88,6 +88,8 @@ class SelectorConfig:
     # Only frames that look more like the base keyframe than like the last selected one compete
     # (see _admissible); False is the paper's window as written.
     new_content_only: bool = True
+    # sc_BR: "eq3" (the paper's formula) or "exposure" (mean lightness only, see quality.brightness_raw)
+    brightness: str = "eq3"
 
     def validate(self) -> None:
         if self.mode not in MODES:
@@ -98,6 +100,8 @@ class SelectorConfig:
             raise ValueError("track_width must be at least 32")
         if not 0 <= self.border < 0.5:
             raise ValueError("border must be in [0, 0.5)")
+        if self.brightness not in BRIGHTNESS_SCORES:
+            raise ValueError(f"brightness must be one of {', '.join(BRIGHTNESS_SCORES)}, not {self.brightness!r}")
 
 
 @dataclass
@@ -238,7 +242,7 @@ class KeyframeSelector:
         s = self._tock("trigger", s)
         blur = blur_raw(g112)
         s = self._tock("blur", s)
-        bright = brightness_raw(q112)
+        bright = brightness_raw(q112, cfg.brightness)
         self._tock("brightness", s)
 
         self._buffer.append(_Entry(idx, float(t), frame_bgr, pose, blur, bright, half, lay))

@@ -46,6 +46,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--paper-window", action="store_true",
                    help="let every frame of the candidate window compete, as the paper does, also those "
                         "that look more like the last selected keyframe than like the base one")
+    p.add_argument("--brightness", choices=("eq3", "exposure"), default="eq3",
+                   help="brightness score: eq3 (the paper's formula) or exposure (mean lightness only)")
     p.add_argument("--threads", type=int, default=2, help="ONNX Runtime intra-op threads (spinning off)")
     p.add_argument("--realtime", action="store_true", help="deliver frames at the recording's own rate")
     p.add_argument("--limit", type=int, help="stop after this many frames")
@@ -112,7 +114,7 @@ def main(argv: list[str] | None = None) -> int:
     config = SelectorConfig(
         mode=args.mode, trigger=args.trigger, fps=rec.fps, max_window=args.max_window, border=args.border,
         visual=VisualTriggerConfig(max_frames=None), pose=PoseTriggerConfig(t_min=args.t_min, r_min=args.r_min),
-        new_content_only=not args.paper_window,
+        new_content_only=not args.paper_window, brightness=args.brightness,
     )
     out = Path(args.out)
     try:
