@@ -93,9 +93,10 @@ class GeometricCheck:
     """Whether two frames see the same place, checked as a V-SLAM checks a loop candidate.
 
     ORB matches that pass Lowe's ratio test (0.8) must fit one fundamental matrix (RANSAC, 1 px at
-    the features' scale) with at least ``min_inliers`` inliers. Measured on the shared recordings
-    (500 features at 640 px): frames 1–10 apart share 25–300 inliers, unrelated frames 0–8 (90th
-    percentile), so the default of 20 separates them. ``features_of(frame) -> (points, descriptors)``;
+    the features' scale) with at least ``min_inliers`` inliers. Measured on the shared handheld
+    motion video (500 features at 640 px, 10th–90th percentile): frames 1–10 apart share 25–300
+    inliers, frames 13 s apart (other views) 0–8, so the default of 20 separates them; EuRoC
+    frames 4 s apart still share 170–290 (the same room). ``features_of(frame) -> (points, descriptors)``;
     inlier counts are cached per pair (the same query meets the same keyframe in many sets).
     """
 
