@@ -4,7 +4,8 @@
 
 Per recording: words Tesseract reads on the keyframes (recall of a word list where the recording
 has known text) and ORB bag-of-words place recognition of held-back query frames (scored with the
-time label and with the geometric check), at 100 / 50 / 20 % of the base keyframe count. Protocol: edge/evaluation/experiment.py and docs/keyframes.md.
+time label and with the geometric check), at 100 / 50 / 20 % of the base keyframe count.
+Protocol: edge/evaluation/experiment.py and docs/keyframes.md.
 ``--folds``: how many disjoint held-back query sets per recording (default: all of them, i.e.
 every frame is a query once, where no OCR runs; 3 where it does, OCR being most of the time).
 """
@@ -24,7 +25,7 @@ sys.path.insert(0, str(REPO))
 
 from edge.evaluation.experiment import evaluate_recording  # noqa: E402
 from edge.evaluation.ocr import tesseract_available  # noqa: E402
-from edge.keyframes import SelectorConfig, VisualTriggerConfig  # noqa: E402
+from edge.keyframes import BRIGHTNESS_SCORES, SelectorConfig, VisualTriggerConfig  # noqa: E402
 from edge.replay.source import open_recording  # noqa: E402
 from edge.segmenter import Segmenter  # noqa: E402
 
@@ -109,7 +110,7 @@ def main() -> int:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--paper-window", action="store_true",
                     help="every window frame competes (the paper as written), not only those showing new content")
-    ap.add_argument("--brightness", default="eq3", choices=("eq3", "exposure"),
+    ap.add_argument("--brightness", default="eq3", choices=BRIGHTNESS_SCORES,
                     help="sc_BR: eq3 (the paper's formula) or exposure (mean lightness only)")
     ap.add_argument("--random-control", action="store_true",
                     help="add the control 'random': a random frame of each window quality competed over "

@@ -20,7 +20,7 @@ __all__ = ["QUALITY_SIZE", "BRIGHTNESS_SCORES", "quality_raw", "normalise_in_win
 QUALITY_SIZE = (112, 112)
 _MID_L = 127.5  # OpenCV's 8-bit LAB stores L·255/100, so mid-scale is 127.5
 # The spread eq. 3's contrast term is replaced by in "exposure": a quarter of mid-scale, about the
-# lightness standard deviation of an ordinary frame (10–49 on the shared recordings).
+# lightness standard deviation of an ordinary frame (10–49 over the hover video's frames).
 _REF_SPREAD_L = _MID_L / 4
 BRIGHTNESS_SCORES = ("eq3", "exposure")
 

@@ -20,7 +20,14 @@ from pathlib import Path
 
 import cv2
 
-from edge.keyframes import MODES, KeyframeSelector, PoseTriggerConfig, SelectorConfig, VisualTriggerConfig
+from edge.keyframes import (
+    BRIGHTNESS_SCORES,
+    MODES,
+    KeyframeSelector,
+    PoseTriggerConfig,
+    SelectorConfig,
+    VisualTriggerConfig,
+)
 from edge.replay.report import contact_sheet, draw_timeline, write_html
 from edge.replay.source import SourceError, open_recording
 
@@ -46,7 +53,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--paper-window", action="store_true",
                    help="let every frame of the candidate window compete, as the paper does, also those "
                         "that look more like the last selected keyframe than like the base one")
-    p.add_argument("--brightness", choices=("eq3", "exposure"), default="eq3",
+    p.add_argument("--brightness", choices=BRIGHTNESS_SCORES, default="eq3",
                    help="brightness score: eq3 (the paper's formula) or exposure (mean lightness only)")
     p.add_argument("--threads", type=int, default=2, help="ONNX Runtime intra-op threads (spinning off)")
     p.add_argument("--realtime", action="store_true", help="deliver frames at the recording's own rate")
