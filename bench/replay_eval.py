@@ -1,6 +1,6 @@
 """The paper's keyframe evaluation (Fig. 6) on the shared recordings, all modes at equal budgets.
 
-    python bench/replay_eval.py --model M.onnx [--only text,euroc,motion,hover] [--folds N] [--out bench/out/replay_eval.json]
+    python bench/replay_eval.py --model M.onnx [--only text,icdar-pan,euroc,motion,hover] [--folds N] [--out bench/out/replay_eval.json]
 
 Per recording: words Tesseract reads on the keyframes (recall of a word list where the recording
 has known text) and ORB bag-of-words place recognition of held-back query frames (scored with the
@@ -8,6 +8,8 @@ time label and with the geometric check), at 100 / 50 / 20 % of the base keyfram
 Protocol: edge/evaluation/experiment.py and docs/keyframes.md.
 ``--folds``: how many disjoint held-back query sets per recording (default: all of them, i.e.
 every frame is a query once, where no OCR runs; 3 where it does, OCR being most of the time).
+``--only drone-pan`` (not in the default set): the synthetic sweep over the drone survey photos,
+kept out of the recordings the selection's variants were compared on (docs/keyframes.md).
 """
 
 from __future__ import annotations
@@ -55,7 +57,6 @@ def icdar_pan(seed: int = 0, frames_per_scene: int = 40, view=(800, 450)):
     root = DATA / "icdar2015"
     rng = np.random.default_rng(seed)
     frames, words_of = [], {}
-    vw, vh = view
     for n in range(201, 251):
         words = []
         for line in (root / "gt" / f"gt_img_{n}.txt").read_text(encoding="utf-8-sig").splitlines():
@@ -69,25 +70,52 @@ def icdar_pan(seed: int = 0, frames_per_scene: int = 40, view=(800, 450)):
         img = cv2.imread(str(root / "images" / f"img_{n}.jpg"))
         if img is None:
             continue
-        h, w = img.shape[:2]
-        for k in range(frames_per_scene):
-            u = k / (frames_per_scene - 1)
-            x = int(round(u * (w - vw)))
-            y = int(round((h - vh) / 2 * (1 + 0.8 * np.sin(2 * np.pi * u))))
-            f = img[y : y + vh, x : x + vw].copy()
-            if rng.random() < 0.4:
-                ln = int(rng.integers(7, 26))
-                kern = np.full((1, ln), 1.0 / ln, np.float32)
-                f = cv2.filter2D(f, -1, kern)
-            r = rng.random()
-            if r < 0.1:
-                f = cv2.convertScaleAbs(f, alpha=0.45)
-            elif r < 0.2:
-                f = cv2.convertScaleAbs(f, alpha=1.8)
+        for f in _sweep(img, frames_per_scene, view, rng):
             i = len(frames)
             frames.append((i, i / 25.0, f, None))
             words_of[i] = words
     return frames, words_of
+
+
+def _sweep(img, n: int, view, rng):
+    """``n`` frames of a camera panning across ``img`` (so content enters, crosses and leaves the
+    view), horizontal motion blur (7–25 px) on 40 % of them and under/over-exposure (×0.45 / ×1.8)
+    on 20 %."""
+    import numpy as np
+
+    vw, vh = view
+    h, w = img.shape[:2]
+    for k in range(n):
+        u = k / (n - 1)
+        x = int(round(u * (w - vw)))
+        y = int(round((h - vh) / 2 * (1 + 0.8 * np.sin(2 * np.pi * u))))
+        f = img[y : y + vh, x : x + vw].copy()
+        if rng.random() < 0.4:
+            ln = int(rng.integers(7, 26))
+            f = cv2.filter2D(f, -1, np.full((1, ln), 1.0 / ln, np.float32))
+        r = rng.random()
+        if r < 0.1:
+            f = cv2.convertScaleAbs(f, alpha=0.45)
+        elif r < 0.2:
+            f = cv2.convertScaleAbs(f, alpha=1.8)
+        yield f
+
+
+def drone_pan(seed: int = 0, frames_per_scene: int = 40, view=(800, 450)):
+    """The same synthetic sweep over the 18 consecutive Brighton-beach drone survey photos
+    (2000×1125, nadir, overlapping along the flight line): aerial imagery with no text, for place
+    recognition. Returns frames."""
+    import numpy as np
+
+    rng = np.random.default_rng(seed)
+    frames = []
+    for path in sorted((DATA / "drone_aerial_brighton_beach" / "images_2000px").glob("*.[jJ][pP][gG]")):
+        img = cv2.imread(str(path))
+        if img is None:
+            continue
+        for f in _sweep(img, frames_per_scene, view, rng):
+            frames.append((len(frames), len(frames) / 25.0, f, None))
+    return frames
 
 
 def _print_vs_base(rows, metric: str, digits: int, mark_better: bool = False) -> None:
@@ -133,6 +161,9 @@ def main() -> int:
         if name == "icdar-pan":
             frames, words_of = icdar_pan()
             fps, label, words, q_every = 25.0, "ICDAR 2015 test 201-250, synthetic camera sweep", None, 10
+        elif name == "drone-pan":
+            frames = drone_pan()
+            fps, label, words, q_every = 25.0, "Brighton-beach drone survey photos, synthetic camera sweep", None, 10
         else:
             path, words, q_every = RECORDINGS[name]
             rec = open_recording(path)
