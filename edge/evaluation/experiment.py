@@ -199,7 +199,7 @@ def evaluate_recording(frames, config: SelectorConfig, segmenter, modes=("base",
         if place and queries:
             vocab_ids = ids[::5]
             log(f"place: vocabulary from {len(vocab_ids)} stream frames, {len(queries)} queries")
-            vocab = OrbVocabulary().build([by_id[i] for i in vocab_ids])
+            vocab = OrbVocabulary().fit([features_of(i)[1] for i in vocab_ids])
             vocab_words = vocab.k
             vecs = {i: vocab.vector(features_of(i)[1]) for i in needed}
             qids = [q[0] for q in queries]

@@ -51,7 +51,10 @@ class OrbVocabulary:
         return self.features(image_bgr)[1]
 
     def build(self, images: list[np.ndarray], max_descriptors: int = 40000) -> "OrbVocabulary":
-        des = [self.descriptors(im) for im in images]
+        return self.fit([self.descriptors(im) for im in images], max_descriptors)
+
+    def fit(self, des: list[np.ndarray], max_descriptors: int = 40000) -> "OrbVocabulary":
+        """The vocabulary from each sample image's descriptors (when they are computed anyway)."""
         allp = np.concatenate([d for d in des if len(d)]) if any(len(d) for d in des) else None
         if allp is None or len(allp) < self.k:
             raise ValueError(f"too few ORB features ({0 if allp is None else len(allp)}) for {self.k} words")
@@ -68,7 +71,7 @@ class OrbVocabulary:
         for d in des:
             if len(d):
                 df[np.unique(self._assign(d))] += 1
-        self.idf = np.log((len(images) + 1) / (df + 1))
+        self.idf = np.log((len(des) + 1) / (df + 1))
         return self
 
     def _assign(self, des: np.ndarray) -> np.ndarray:
