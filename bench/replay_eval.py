@@ -8,8 +8,10 @@ time label and with the geometric check), at 100 / 50 / 20 % of the base keyfram
 Protocol: edge/evaluation/experiment.py and docs/keyframes.md.
 ``--folds``: how many disjoint held-back query sets per recording (default: all of them, i.e.
 every frame is a query once, where no OCR runs; 3 where it does, OCR being most of the time).
-``--only drone-pan`` (not in the default set): the synthetic sweep over the drone survey photos,
-kept out of the recordings the selection's variants were compared on (docs/keyframes.md).
+Not in the default set, kept out of the recordings the selection's variants were compared on
+(docs/keyframes.md): ``drone-pan``, the synthetic sweep over the drone survey photos; ``icdar-light``
+and ``drone-light``, sweeps under changing light (auto-exposure swings with sensor clipping and
+noise, veiling glare) over the ICDAR test images and the drone photos.
 """
 
 from __future__ import annotations
@@ -41,7 +43,7 @@ RECORDINGS = {
 }
 
 
-def icdar_pan(seed: int = 0, frames_per_scene: int = 40, view=(800, 450)):
+def icdar_pan(seed: int = 0, frames_per_scene: int = 40, view=(800, 450), sweep=None):
     """A camera sweeping over real scene-text photos: ICDAR 2015 test images 201–250 (held out from
     the model's training) with at least 3 legible words, 40 frames each, cut to the next.
 
@@ -70,7 +72,7 @@ def icdar_pan(seed: int = 0, frames_per_scene: int = 40, view=(800, 450)):
         img = cv2.imread(str(root / "images" / f"img_{n}.jpg"))
         if img is None:
             continue
-        for f in _sweep(img, frames_per_scene, view, rng):
+        for f in (sweep or _sweep)(img, frames_per_scene, view, rng):
             i = len(frames)
             frames.append((i, i / 25.0, f, None))
             words_of[i] = words
@@ -101,10 +103,45 @@ def _sweep(img, n: int, view, rng):
         yield f
 
 
-def drone_pan(seed: int = 0, frames_per_scene: int = 40, view=(800, 450)):
+def _lit_sweep(img, n: int, view, rng):
+    """``n`` frames of the same pan under changing light instead of uniform exposure bursts.
+
+    Applied in linear light (sRGB gamma ~2.2), so that what a camera loses is lost: an exposure
+    swing of 0.6–1.5 stops (auto-exposure hunting, clouds) with sensor saturation at 1.0 and shot +
+    read noise (dark frames get grainy); on one burst of about a quarter of the frames, veiling
+    glare (a light source in or near the view: a uniform veil plus a bright lobe) that lifts the
+    mean and flattens the contrast; horizontal motion blur (7–25 px) on 30 % of frames.
+    """
+    import numpy as np
+
+    vw, vh = view
+    h, w = img.shape[:2]
+    amp, cycles, phase = rng.uniform(0.6, 1.5), rng.uniform(0.5, 1.5), rng.uniform(0, 2 * np.pi)
+    g0 = int(rng.integers(0, n - n // 4))
+    glare = range(g0, g0 + n // 4)
+    yy, xx = np.mgrid[0:vh, 0:vw].astype(np.float32)
+    for k in range(n):
+        u = k / (n - 1)
+        x = int(round(u * (w - vw)))
+        y = int(round((h - vh) / 2 * (1 + 0.8 * np.sin(2 * np.pi * u))))
+        f = img[y : y + vh, x : x + vw]
+        if rng.random() < 0.3:
+            ln = int(rng.integers(7, 26))
+            f = cv2.filter2D(f, -1, np.full((1, ln), 1.0 / ln, np.float32))
+        lin = (f.astype(np.float32) / 255.0) ** 2.2 * 2.0 ** (amp * np.sin(2 * np.pi * cycles * u + phase))
+        if k in glare:
+            a = rng.uniform(0.08, 0.35)
+            cx, cy, s = rng.uniform(0, vw), rng.uniform(0, vh), rng.uniform(0.3, 0.8) * vw
+            lobe = np.exp(-((xx - cx) ** 2 + (yy - cy) ** 2) / (2 * s * s))
+            lin = lin + (a * (0.35 + 0.65 * lobe))[..., None]
+        lin = lin + rng.normal(0.0, 1.0, lin.shape).astype(np.float32) * (0.012 * np.sqrt(np.clip(lin, 0, 1)) + 0.002)
+        yield (np.clip(lin, 0.0, 1.0) ** (1 / 2.2) * 255.0 + 0.5).astype(np.uint8)
+
+
+def drone_pan(seed: int = 0, frames_per_scene: int = 40, view=(800, 450), sweep=_sweep):
     """The same synthetic sweep over the 18 consecutive Brighton-beach drone survey photos
     (2000×1125, nadir, overlapping along the flight line): aerial imagery with no text, for place
-    recognition. Returns frames."""
+    recognition. ``sweep``: the degradations (``_sweep`` or ``_lit_sweep``). Returns frames."""
     import numpy as np
 
     rng = np.random.default_rng(seed)
@@ -113,7 +150,7 @@ def drone_pan(seed: int = 0, frames_per_scene: int = 40, view=(800, 450)):
         img = cv2.imread(str(path))
         if img is None:
             continue
-        for f in _sweep(img, frames_per_scene, view, rng):
+        for f in sweep(img, frames_per_scene, view, rng):
             frames.append((len(frames), len(frames) / 25.0, f, None))
     return frames
 
@@ -161,9 +198,13 @@ def main() -> int:
         if name == "icdar-pan":
             frames, words_of = icdar_pan()
             fps, label, words, q_every = 25.0, "ICDAR 2015 test 201-250, synthetic camera sweep", None, 10
-        elif name == "drone-pan":
-            frames = drone_pan()
-            fps, label, words, q_every = 25.0, "Brighton-beach drone survey photos, synthetic camera sweep", None, 10
+        elif name == "icdar-light":
+            frames, words_of = icdar_pan(seed=1, sweep=_lit_sweep)
+            fps, label, words, q_every = 25.0, "ICDAR 2015 test 201-250, synthetic sweep under changing light", None, 10
+        elif name in ("drone-pan", "drone-light"):
+            frames = drone_pan(seed=1, sweep=_lit_sweep) if name == "drone-light" else drone_pan()
+            fps, label, words, q_every = 25.0, "Brighton-beach drone survey photos, synthetic camera sweep" + (
+                " under changing light" if name == "drone-light" else ""), None, 10
         else:
             path, words, q_every = RECORDINGS[name]
             rec = open_recording(path)
