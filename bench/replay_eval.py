@@ -29,7 +29,7 @@ sys.path.insert(0, str(REPO))
 
 from edge.evaluation.experiment import evaluate_recording  # noqa: E402
 from edge.evaluation.ocr import tesseract_available  # noqa: E402
-from edge.keyframes import BRIGHTNESS_SCORES, SelectorConfig, VisualTriggerConfig  # noqa: E402
+from edge.keyframes import BRIGHTNESS_SCORES, DEFAULT_BRIGHTNESS, SelectorConfig, VisualTriggerConfig  # noqa: E402
 from edge.replay.source import open_recording  # noqa: E402
 from edge.segmenter import Segmenter  # noqa: E402
 
@@ -175,8 +175,8 @@ def main() -> int:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--paper-window", action="store_true",
                     help="every window frame competes (the paper as written), not only those showing new content")
-    ap.add_argument("--brightness", default="eq3", choices=BRIGHTNESS_SCORES,
-                    help="sc_BR: eq3 (the paper's formula) or exposure (mean lightness only)")
+    ap.add_argument("--brightness", default=DEFAULT_BRIGHTNESS, choices=BRIGHTNESS_SCORES,
+                    help="sc_BR: exposure (mean lightness only, the default) or eq3 (the paper's formula)")
     ap.add_argument("--random-control", action="store_true",
                     help="add the control 'random': a random frame of each window quality competed over "
                          "(what moving a keyframe costs, whatever frame it moves to)")

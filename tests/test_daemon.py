@@ -70,6 +70,11 @@ def test_defaults_run_without_a_file():
     assert Path(cfg.camera["source"]).is_file()  # the built-in sample video ships with the package
     assert cfg.mavlink["connection"] == "udpin:0.0.0.0:14550" and cfg.mavlink["rates"]
     assert cfg.service["stop_timeout_s"] == 20.0
+    # The daemon's default selection is the selector's (edge-replay runs the same one).
+    from edge.keyframes import SelectorConfig
+
+    assert cfg.selection["brightness"] == SelectorConfig().brightness == "exposure"
+    assert cfg.selection["new_content_only"] == SelectorConfig().new_content_only
 
 
 @pytest.mark.parametrize("text, message", [

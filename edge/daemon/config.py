@@ -64,8 +64,8 @@ SCHEMA: dict[str, dict[str, tuple[tuple[type, ...], Any, Any, str]]] = {
         "track_width": ((int,), 320, lambda v: v >= 32, ">= 32"),
         # false = the paper's candidate window as written (docs/keyframes.md, "New content only")
         "new_content_only": ((bool,), True, None, ""),
-        # eq3 = the paper's brightness formula; exposure = mean lightness only (docs/keyframes.md, "Scores")
-        "brightness": ((str,), "eq3", lambda v: v in ("eq3", "exposure"), "one of eq3, exposure"),
+        # exposure = mean lightness only; eq3 = the paper's formula (docs/keyframes.md, "Scores")
+        "brightness": ((str,), "exposure", lambda v: v in ("eq3", "exposure"), "one of eq3, exposure"),
         "t_min": ((int, float), 0.3, _pos, "> 0"),
         "r_min": ((int, float), 0.2, _pos, "> 0"),
         "min_interval_s": ((int, float), 0.0, _nonneg, ">= 0"),

@@ -4,7 +4,7 @@ Entry point: :class:`KeyframeSelector` (streaming, one frame at a time), used by
 ``edge-replay`` and the daemon so recorded and live flights run the same code path.
 """
 
-from edge.keyframes.quality import BRIGHTNESS_SCORES, normalise_in_window, quality_raw
+from edge.keyframes.quality import BRIGHTNESS_SCORES, DEFAULT_BRIGHTNESS, normalise_in_window, quality_raw
 from edge.keyframes.selector import MODES, STAGES, Keyframe, KeyframeSelector, SelectorConfig
 from edge.keyframes.semantic import semantic_scores
 from edge.keyframes.triggers import (
@@ -18,6 +18,7 @@ from edge.keyframes.window import Window, candidate_window
 
 __all__ = [
     "BRIGHTNESS_SCORES",
+    "DEFAULT_BRIGHTNESS",
     "MODES",
     "STAGES",
     "Keyframe",

@@ -23,6 +23,9 @@ _MID_L = 127.5  # OpenCV's 8-bit LAB stores L·255/100, so mid-scale is 127.5
 # lightness standard deviation of an ordinary frame (10–49 over the hover video's frames).
 _REF_SPREAD_L = _MID_L / 4
 BRIGHTNESS_SCORES = ("eq3", "exposure")
+# Not eq. 3: on the recordings measured, eq. 3's contrast penalty made the selection worse than the
+# V-SLAM's own keyframes for relocalisation, and exposure did not (docs/keyframes.md, "Scores").
+DEFAULT_BRIGHTNESS = "exposure"
 
 
 def blur_raw(gray112: np.ndarray) -> float:
@@ -30,7 +33,7 @@ def blur_raw(gray112: np.ndarray) -> float:
     return float(np.mean(lap * lap))
 
 
-def brightness_raw(bgr112: np.ndarray, score: str = "eq3") -> float:
+def brightness_raw(bgr112: np.ndarray, score: str = DEFAULT_BRIGHTNESS) -> float:
     """sc_BR of a 112×112 frame. ``eq3``: 1 / mean (L − mid)², the paper's formula. ``exposure``:
     1 / ((mean L − mid)² + (mid/4)²), the paper's wording ("based on the total luminance").
 
@@ -46,7 +49,7 @@ def brightness_raw(bgr112: np.ndarray, score: str = "eq3") -> float:
     return 1.0 / (1.0 + float(np.mean(lum * lum)))
 
 
-def quality_raw(bgr: np.ndarray, brightness: str = "eq3") -> tuple[float, float]:
+def quality_raw(bgr: np.ndarray, brightness: str = DEFAULT_BRIGHTNESS) -> tuple[float, float]:
     """(sc_BL, sc_BR) of a BGR (or grey) frame of any size; resized to 112×112 here when needed."""
     if bgr.ndim == 2:
         bgr = cv2.cvtColor(bgr, cv2.COLOR_GRAY2BGR)

@@ -33,7 +33,14 @@ from typing import Callable
 import cv2
 import numpy as np
 
-from edge.keyframes.quality import BRIGHTNESS_SCORES, QUALITY_SIZE, blur_raw, brightness_raw, normalise_in_window
+from edge.keyframes.quality import (
+    BRIGHTNESS_SCORES,
+    DEFAULT_BRIGHTNESS,
+    QUALITY_SIZE,
+    blur_raw,
+    brightness_raw,
+    normalise_in_window,
+)
 from edge.keyframes.semantic import semantic_scores
 from edge.keyframes.triggers import BaseTrigger, PoseTriggerConfig, VisualTriggerConfig
 from edge.keyframes.window import Window, candidate_window, max_after
@@ -88,8 +95,9 @@ class SelectorConfig:
     # Only frames that look more like the base keyframe than like the last selected one compete
     # (see _admissible); False is the paper's window as written.
     new_content_only: bool = True
-    # sc_BR: "eq3" (the paper's formula) or "exposure" (mean lightness only, see quality.brightness_raw)
-    brightness: str = "eq3"
+    # sc_BR: "exposure" (mean lightness only, see quality.brightness_raw) or "eq3" (the paper's
+    # formula, which also marks contrast down)
+    brightness: str = DEFAULT_BRIGHTNESS
 
     def validate(self) -> None:
         if self.mode not in MODES:

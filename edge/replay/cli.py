@@ -22,6 +22,7 @@ import cv2
 
 from edge.keyframes import (
     BRIGHTNESS_SCORES,
+    DEFAULT_BRIGHTNESS,
     MODES,
     KeyframeSelector,
     PoseTriggerConfig,
@@ -53,8 +54,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--paper-window", action="store_true",
                    help="let every frame of the candidate window compete, as the paper does, also those "
                         "that look more like the last selected keyframe than like the base one")
-    p.add_argument("--brightness", choices=BRIGHTNESS_SCORES, default="eq3",
-                   help="brightness score: eq3 (the paper's formula) or exposure (mean lightness only)")
+    p.add_argument("--brightness", choices=BRIGHTNESS_SCORES, default=DEFAULT_BRIGHTNESS,
+                   help="brightness score: exposure (mean lightness only, the default) or eq3 (the paper's "
+                        "formula, which also marks contrast down)")
     p.add_argument("--threads", type=int, default=2, help="ONNX Runtime intra-op threads (spinning off)")
     p.add_argument("--realtime", action="store_true", help="deliver frames at the recording's own rate")
     p.add_argument("--limit", type=int, help="stop after this many frames")
