@@ -31,11 +31,12 @@ __all__ = ["ExportOptions", "GateFailed", "run_export", "FP32_REWRITES", "INT8_R
 # Rewrites kept for each precision, each measured side by side (docs/export.md, bench/export.py).
 # FP32: folding the crop into ConvTranspose pads pays; fusing the 3-channel separable conv is
 # neutral in FP32 (within +-2 %) and the sub-pixel form costs more (NCHWc reorders and
-# DepthToSpace eat what col2im saves), so neither ships in FP32. INT8: the sub-pixel form turns
-# the upsamplings into QLinearConvs (all but the full-resolution logits layer, where it loses)
-# and the fused first conv saves ~4 %.
+# DepthToSpace eat what col2im saves), so neither ships in FP32. INT8: the sub-pixel phases turn
+# the upsamplings into QLinearConvs (all but the full-resolution logits layer, where it loses),
+# interleaved by a channels-last reshape instead of DepthToSpace (ORT runs QLinearConv NHWC), and
+# the fused first conv saves ~4 %.
 FP32_REWRITES = ["fold_crop_into_convtranspose"]
-INT8_REWRITES = ["fold_crop_into_convtranspose", "fuse_separable", "convtranspose_to_subpixel_hidden"]
+INT8_REWRITES = ["fold_crop_into_convtranspose", "fuse_separable", "convtranspose_to_row_phases_hidden"]
 # Rewrites only reorder float sums; the bound is relative to the largest logit.
 REWRITE_TOLERANCE = 1e-4
 

@@ -20,6 +20,15 @@ two Slices that keep the first 2H x 2W. Passes:
   in. In FP32 on ORT 1.32 it does not pay (DepthToSpace and the NCHWc reorders around it eat the
   gain); in INT8 it does: each phase Conv becomes a QLinearConv, while ORT's CPU EP has no INT8
   ConvTranspose at all.
+- ``convtranspose_to_row_phases``: the same phases without DepthToSpace, for graphs whose
+  convolutions ORT runs channels-last (INT8: QLinearConv is NHWC inside ORT). One Conv per output
+  row parity computes both column phases (even rows: a 2x2 kernel holding the ee taps and the eo
+  taps in its right column; odd rows: a 1x2 kernel, oe and oo), a Concat on W puts each even
+  row's values before the odd row's, and in channels-last memory [N, H, 2W, 2C] already *is*
+  [N, 2H, 2W, C]: Transpose to NHWC -> Reshape -> Transpose back. ORT cancels both Transposes
+  against its own layout transposes, so the interleave costs no pass over the data (DepthToSpace
+  and the NCHW<->NHWC transposes around it were 17 % of the INT8 time). 4/3 of the phases' MACs
+  (the zero taps); needs the static spatial size (batch may be dynamic).
 - ``fuse_separable``: depthwise + pointwise Conv -> one dense Conv for narrow inputs (the
   3-channel image: ORT's depthwise kernel on 3 channels at full resolution is slow).
 """
@@ -31,7 +40,7 @@ import onnx
 from onnx import helper, numpy_helper
 
 __all__ = ["fold_crop_into_convtranspose", "convtranspose_to_subpixel", "fuse_separable", "subpixel_weights",
-           "REWRITES", "apply_rewrites"]
+           "row_phase_weights", "REWRITES", "apply_rewrites"]
 
 
 class _Graph:
@@ -201,15 +210,37 @@ def subpixel_weights(w: np.ndarray) -> list[tuple[str, np.ndarray, list[int]]]:
     return out
 
 
-def convtranspose_to_subpixel(model: onnx.ModelProto, only=None, keep_output_layer: bool = False) -> int:
-    """'SAME'-cropped ConvTranspose(k3, s2) -> 4 phase Convs + Concat + DepthToSpace(DCR).
+def row_phase_weights(w: np.ndarray) -> list[tuple[str, np.ndarray, list[int]]]:
+    """The two row-parity kernels of a 3x3 stride-2 transposed-conv weight ``w`` [Cin, Cout, 3, 3].
+
+    Returns (rows, Conv weight [2*Cout, Cin, kh, 2], ONNX pads): even output rows (2x2 kernel over
+    input rows i-1, i: the ee phase, then the eo phase in the right column, left column zero) and
+    odd output rows (1x2 kernel over row i: oe, then oo in the right column). Output channel
+    b*Cout + c is column parity b of channel c.
+    """
+    ee, eo, oe, oo = (k for _, k, _ in subpixel_weights(w))
+    cout, cin = ee.shape[:2]
+    even = np.zeros((2 * cout, cin, 2, 2), np.float32)
+    even[:cout], even[cout:, :, :, 1:] = ee, eo
+    odd = np.zeros((2 * cout, cin, 1, 2), np.float32)
+    odd[:cout], odd[cout:, :, :, 1:] = oe, oo
+    return [("even", even, [1, 1, 0, 0]), ("odd", odd, [0, 1, 0, 0])]
+
+
+def convtranspose_to_subpixel(model: onnx.ModelProto, only=None, keep_output_layer: bool = False,
+                              interleave: str = "depth_to_space") -> int:
+    """'SAME'-cropped ConvTranspose(k3, s2) -> 4 phase Convs + Concat + DepthToSpace(DCR), or with
+    ``interleave="row_phases"`` 2 row-parity Convs + Concat(W) + channels-last Reshape (module doc).
 
     Accepts either form: ConvTranspose(pads 0) + crop Slices, or ConvTranspose(pads [0,0,1,1]).
     ``only(cin, cout)``: rewrite just the deconvolutions it accepts (None: all).
     ``keep_output_layer``: leave the deconvolution that writes the graph output (MiniNet's
-    full-resolution logits) alone: in INT8 its DepthToSpace + dequantization at full resolution
+    full-resolution logits) alone: in INT8 its interleave + dequantization at full resolution
     cost more than its FP32 ConvTranspose (measured, see docs/export.md).
+    ``row_phases`` skips a deconvolution whose input height or width is not static.
     """
+    if interleave not in ("depth_to_space", "row_phases"):
+        raise ValueError(f"interleave must be depth_to_space or row_phases, not {interleave!r}")
     gr = _Graph(model)
     changed, dead = 0, []
     new_nodes: dict[int, list[onnx.NodeProto]] = {}
@@ -233,6 +264,15 @@ def convtranspose_to_subpixel(model: onnx.ModelProto, only=None, keep_output_lay
             continue
         bias = gr.value(node.input[2]) if len(node.input) > 2 and node.input[2] else None
         base = node.name or f"deconv{idx}"
+        if interleave == "row_phases":
+            nodes = _row_phase_nodes(gr, node, w, bias, base, out)
+            if nodes is None:
+                continue
+            new_nodes[id(node)] = nodes
+            dead.append(node)
+            dead += [s for s, _, _ in slices]
+            changed += 1
+            continue
         phase_outs, nodes = [], []
         for phase, k, ph_pads in subpixel_weights(w):
             wname = gr.add_init(f"{base}_{phase}_w", k)
@@ -262,6 +302,34 @@ def convtranspose_to_subpixel(model: onnx.ModelProto, only=None, keep_output_lay
         gr.g.node.extend(order)
         _drop_unused_initializers(model)
     return changed
+
+
+def _row_phase_nodes(gr: _Graph, node: onnx.NodeProto, w: np.ndarray, bias, base: str, out: str):
+    """The row-phase replacement of one deconvolution ``node`` writing ``out``; None when the
+    input's spatial size is not static."""
+    shape = gr.shape(node.input[0])
+    if shape is None or len(shape) != 4 or not all(isinstance(d, int) and d > 0 for d in shape[2:]):
+        return None
+    h, wd = shape[2], shape[3]
+    cout = w.shape[1]
+    nodes, rows = [], []
+    for parity, k, pads in row_phase_weights(w):
+        inputs = [node.input[0], gr.add_init(f"{base}_{parity}_w", k)]
+        if bias is not None:
+            inputs.append(gr.add_init(f"{base}_{parity}_b", np.concatenate([bias, bias]).astype(np.float32)))
+        o = gr.unique(f"{base}_{parity}_rows")
+        nodes.append(helper.make_node("Conv", inputs, [o], name=gr.unique(f"{base}_{parity}"),
+                                      kernel_shape=list(k.shape[2:]), pads=pads))
+        rows.append(o)
+    cat, nhwc, up = (gr.unique(f"{base}_{s}") for s in ("rows", "nhwc", "up_nhwc"))
+    shape_init = gr.add_init(f"{base}_up_shape", np.array([-1, 2 * h, 2 * wd, cout], np.int64))
+    nodes += [
+        helper.make_node("Concat", rows, [cat], name=gr.unique(f"{base}_rows_cat"), axis=3),  # [N, 2C, H, 2W]
+        helper.make_node("Transpose", [cat], [nhwc], name=gr.unique(f"{base}_to_nhwc"), perm=[0, 2, 3, 1]),
+        helper.make_node("Reshape", [nhwc, shape_init], [up], name=gr.unique(f"{base}_interleave")),
+        helper.make_node("Transpose", [up], [out], name=gr.unique(f"{base}_to_nchw"), perm=[0, 3, 1, 2]),
+    ]
+    return nodes
 
 
 def _drop_unused_initializers(model: onnx.ModelProto) -> None:
@@ -327,6 +395,8 @@ REWRITES = {
     "fold_crop_into_convtranspose": fold_crop_into_convtranspose,
     "convtranspose_to_subpixel": convtranspose_to_subpixel,
     "convtranspose_to_subpixel_hidden": lambda m: convtranspose_to_subpixel(m, keep_output_layer=True),
+    "convtranspose_to_row_phases_hidden": lambda m: convtranspose_to_subpixel(m, keep_output_layer=True,
+                                                                              interleave="row_phases"),
     "fuse_separable": fuse_separable,
 }
 

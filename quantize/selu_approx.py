@@ -134,15 +134,43 @@ def _code_histograms(model: onnx.ModelProto, sites: list[dict], inputs, input_na
     return hist
 
 
+# Ops that only move values: ORT runs them on the codes when their DQ and Q match (DropQDQ).
+_DATA_MOVEMENT = {"Slice", "Reshape", "Transpose", "Squeeze", "Unsqueeze", "Flatten", "Identity"}
+
+
 def _set_zero_point(g, q_name: str, zero: int, dtype, new_name: str) -> None:
-    """Give the tensor quantized by node ``q_name`` a new zero point, in its Q and every DQ reading it."""
-    t = numpy_helper.from_array(np.array(zero, dtype=dtype), new_name)
-    g.initializer.append(t)
-    q = next(n for n in g.node if n.name == q_name)
-    q.input[2] = new_name
+    """Give the tensor quantized by node ``q_name`` a new zero point, in its Q and every DQ reading it.
+
+    A data-movement op between that DQ and a Q with the old scale and zero point (e.g. the slice
+    of a residual) gets the new zero point on its Q too: with the pair unequal ORT could not drop
+    it, and the op would run in float between two conversions. The values are the same (they are
+    already floored at the new code 0)."""
+    init = {t.name: t for t in g.initializer}
+    g.initializer.append(numpy_helper.from_array(np.array(zero, dtype=dtype), new_name))
+    consumers: dict[str, list] = collections.defaultdict(list)
     for n in g.node:
-        if n.op_type == "DequantizeLinear" and n.input[0] == q.output[0]:
-            n.input[2] = new_name
+        for i in n.input:
+            consumers[i].append(n)
+
+    def params(node):
+        return tuple(float(numpy_helper.to_array(init[i])) if i in init else None for i in node.input[1:3])
+
+    todo, done = [next(n for n in g.node if n.name == q_name)], set()
+    while todo:
+        q = todo.pop()
+        if q.name in done:
+            continue
+        done.add(q.name)
+        old = params(q)
+        q.input[2] = new_name
+        for dq in consumers[q.output[0]]:
+            if dq.op_type != "DequantizeLinear":
+                continue
+            dq.input[2] = new_name
+            for op in consumers[dq.output[0]]:
+                after = consumers[op.output[0]] if op.op_type in _DATA_MOVEMENT else []
+                if after and all(n.op_type == "QuantizeLinear" and len(n.input) > 2 and params(n) == old for n in after):
+                    todo += after
 
 
 def approximate_selu(in_path: str | Path, out_path: str | Path, inputs, input_name: str = "input",

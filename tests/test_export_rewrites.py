@@ -78,6 +78,34 @@ def test_deconv_rewrites_match_torch_same_convtranspose(cin, cout, h, w, passes)
     assert np.abs(got - ref).max() <= REL_TOL * np.abs(ref).max()
 
 
+@pytest.mark.parametrize("cin,cout,h,w", [(5, 3, 4, 6), (16, 8, 7, 5), (28, 2, 8, 16)])
+@pytest.mark.parametrize("bias", [True, False])
+def test_row_phases_match_torch_same_convtranspose_at_any_batch(cin, cout, h, w, bias):
+    model, wt, b = deconv_graph(cin, cout, h, w, seed=cin, bias=bias)
+    model.graph.input[0].type.tensor_type.shape.dim[0].dim_param = "n"  # a dynamic batch
+    x = np.random.default_rng(1).standard_normal((3, cin, h, w)).astype(np.float32)
+    ref = torch_same_deconv(wt, b if bias else np.zeros(cout, np.float32), x)
+    assert apply_rewrites(model, ["fold_crop_into_convtranspose"])["fold_crop_into_convtranspose"] == 1
+    assert convtranspose_to_subpixel(model, interleave="row_phases") == 1
+    onnx.checker.check_model(model, full_check=True)
+    ops = collections.Counter(n.op_type for n in model.graph.node)
+    assert ops["ConvTranspose"] == ops["DepthToSpace"] == 0 and ops["Conv"] == 2 and ops["Reshape"] == 1
+    got = run(model, x)
+    assert got.shape == ref.shape == (3, cout, 2 * h, 2 * w)
+    assert np.abs(got - ref).max() <= REL_TOL * np.abs(ref).max()
+
+
+def test_row_phases_leave_a_deconvolution_of_unknown_size_alone():
+    model, _, _ = deconv_graph(4, 4, 4, 4)
+    assert fold_crop_into_convtranspose(model) == 1
+    dims = model.graph.input[0].type.tensor_type.shape.dim
+    dims[2].dim_param, dims[3].dim_param = "h", "w"
+    assert convtranspose_to_subpixel(model, interleave="row_phases") == 0
+    assert convtranspose_to_subpixel(model) == 1  # the DepthToSpace form needs no sizes
+    with pytest.raises(ValueError, match="interleave"):
+        convtranspose_to_subpixel(model, interleave="pixel_shuffle")
+
+
 def test_subpixel_without_bias():
     model, wt, _ = deconv_graph(6, 4, 5, 5, bias=False)
     x = np.random.default_rng(2).standard_normal((1, 6, 5, 5)).astype(np.float32)
@@ -124,7 +152,8 @@ def test_rewrites_on_the_exported_mininet_keep_outputs(mininet_onnx):
     x = np.random.default_rng(3).random((1, 3, 64, 128), dtype=np.float32) - 0.5
     with torch.no_grad():
         ref = net(torch.from_numpy(x)).numpy()
-    for passes in (["fold_crop_into_convtranspose"], ["fold_crop_into_convtranspose", "convtranspose_to_subpixel"]):
+    for passes in (["fold_crop_into_convtranspose"], ["fold_crop_into_convtranspose", "convtranspose_to_subpixel"],
+                   ["fold_crop_into_convtranspose", "convtranspose_to_row_phases_hidden"]):
         m = onnx.ModelProto()
         m.CopyFrom(raw)
         sites = apply_rewrites(m, passes)

@@ -87,3 +87,37 @@ def test_model_without_islands_is_left_alone(tmp_path):
     onnx.save(m, str(tmp_path / "p.onnx"))
     assert approximate_selu(tmp_path / "p.onnx", tmp_path / "o.onnx", [np.zeros((1, 2), np.float32)])["nodes"] == 0
     assert [n.op_type for n in onnx.load(str(tmp_path / "o.onnx")).graph.node] == ["Selu"]
+
+
+def test_a_raised_floor_follows_through_a_slice_so_ort_still_drops_its_qdq(tmp_path):
+    """The residual slice of a SELU output (MiniNet's decoder module) reads the island's codes via
+    DQ -> Slice -> Q with the same scale and zero point; when the fit lowers the island's zero point
+    that Q must follow, else ORT keeps the Slice in float between two conversions."""
+    from quantize.selu_approx import _set_zero_point
+
+    inits = [numpy_helper.from_array(np.array(v, dtype=dt), n) for n, v, dt in (
+        ("s", 0.02, np.float32), ("z", 85, np.uint8), ("s2", 0.05, np.float32),
+        ("st", [0], np.int64), ("en", [2], np.int64), ("ax", [1], np.int64))]
+    nodes = [helper.make_node("QuantizeLinear", ["input", "s", "z"], ["yq"], name="q_island"),
+             helper.make_node("DequantizeLinear", ["yq", "s", "z"], ["y"], name="dq"),
+             helper.make_node("Slice", ["y", "st", "en", "ax"], ["ys"], name="slice"),
+             helper.make_node("QuantizeLinear", ["ys", "s", "z"], ["ysq"], name="q_slice"),
+             helper.make_node("DequantizeLinear", ["ysq", "s", "z"], ["out_slice"], name="dq_slice"),
+             helper.make_node("Slice", ["y", "st", "en", "ax"], ["yo"], name="slice_other"),
+             helper.make_node("QuantizeLinear", ["yo", "s2", "z"], ["yoq"], name="q_other"),  # another scale
+             helper.make_node("DequantizeLinear", ["yoq", "s2", "z"], ["out_other"], name="dq_other")]
+    g = helper.make_graph(nodes, "g", [helper.make_tensor_value_info("input", TensorProto.FLOAT, [1, 4, 8, 8])],
+                          [helper.make_tensor_value_info(o, TensorProto.FLOAT, [1, 2, 8, 8])
+                           for o in ("out_slice", "out_other")], inits)
+    m = helper.make_model(g, opset_imports=[helper.make_opsetid("", 18)])
+    m.ir_version = 10
+    _set_zero_point(m.graph, "q_island", 80, np.uint8, "z_raised")
+    zp = {n.name: n.input[2] for n in m.graph.node if n.op_type in ("QuantizeLinear", "DequantizeLinear")}
+    assert zp["q_island"] == zp["dq"] == zp["q_slice"] == zp["dq_slice"] == "z_raised"
+    assert zp["q_other"] == zp["dq_other"] == "z"  # a Q with another scale is a real requantization
+    onnx.save(m, str(tmp_path / "m.onnx"))
+    opt = tmp_path / "opt.onnx"
+    make_session(tmp_path / "m.onnx", optimized_path=str(opt))
+    ops = collections.Counter(n.op_type for n in onnx.load(str(opt)).graph.node)
+    # the matched slice runs on the codes: only the other branch and the outputs still convert
+    assert ops["QuantizeLinear"] == 2 and ops["Slice"] == 2
