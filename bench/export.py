@@ -10,6 +10,8 @@ intra-op spinning setting. Models (same class count for MiniNet and ERFNet):
 - mininet int8 shipped   export.pipeline.INT8_REWRITES, then the avx2 preset (U8S8, per-channel,
                          reduce_range) (what model.int8.onnx ships)
 - mininet int8 nosubpix  INT8 without the sub-pixel rewrite
+- mininet int8 d2s       INT8 with the sub-pixel phases interleaved by DepthToSpace (the form
+                         shipped before the channels-last row-phase interleave)
 - mininet int8 nofusesep INT8 without the separable-conv fusion
 - mininet int8 approx-selu  shipped INT8 + --approx-selu (every SELU island -> a fitted
                          QLinearLeakyRelu table; an approximation, opt-in, checked for accuracy)
@@ -133,7 +135,9 @@ def main(argv=None) -> int:
         variants = {"fp32 raw": [], "fp32 shipped": FP32_REWRITES, "fp32 +fusesep": FP32_REWRITES + ["fuse_separable"],
                     "fp32 +subpix": FP32_REWRITES + ["convtranspose_to_subpixel"]}
         int8_sources = {"int8 shipped": INT8_REWRITES,
-                        "int8 nosubpix": [p for p in INT8_REWRITES if not p.startswith("convtranspose_to_subpixel")],
+                        "int8 nosubpix": [p for p in INT8_REWRITES if not p.startswith("convtranspose_to_")],
+                        "int8 d2s": [p.replace("convtranspose_to_row_phases_hidden", "convtranspose_to_subpixel_hidden")
+                                     for p in INT8_REWRITES],
                         "int8 nofusesep": [p for p in INT8_REWRITES if p != "fuse_separable"]}
         if arch != "mininet":
             variants = {"fp32 raw": []}
@@ -149,11 +153,12 @@ def main(argv=None) -> int:
             q = tmp / f"{arch}-{label.replace(' ', '-')}.onnx"
             quantize_model(src, q, calib, preset)
             paths[f"{arch} {label}"] = q
-            if arch == "mininet" and label == "int8 shipped":
+            if arch == "mininet" and label in ("int8 shipped", "int8 d2s"):
                 from quantize.selu_approx import approximate_selu
-                qa = tmp / f"{arch}-int8-approx-selu.onnx"
+                suffix = "" if label == "int8 shipped" else " d2s"
+                qa = tmp / f"{arch}-int8-approx-selu{suffix.replace(' ', '-')}.onnx"
                 approximate_selu(q, qa, calib)
-                paths[f"{arch} int8 approx-selu"] = qa
+                paths[f"{arch} int8 approx-selu{suffix}"] = qa
 
     t0 = time.perf_counter()
     build("mininet", mininet)
@@ -190,6 +195,10 @@ def main(argv=None) -> int:
             "approx_selu_int8_over_shipped_fp32_cpu": round(cpu["mininet int8 approx-selu"] / cpu["mininet fp32 shipped"], 3),
             "approx_selu_int8_over_shipped_fp32_min": round(mins["mininet int8 approx-selu"] / mins["mininet fp32 shipped"], 3),
             "shipped_fp32_over_raw_cpu": round(cpu["mininet fp32 shipped"] / cpu["mininet fp32 raw"], 3),
+            # the channels-last row-phase interleave against DepthToSpace, INT8 exact and approx-selu
+            "row_phases_over_d2s_int8_p50": round(p50["mininet int8 shipped"] / p50["mininet int8 d2s"], 3),
+            "row_phases_over_d2s_approx_selu_p50": round(p50["mininet int8 approx-selu"]
+                                                         / p50["mininet int8 approx-selu d2s"], 3),
             "fp32_over_roofline": round(p50[mn_fp32] / roofline_ms, 3),
             "best_over_roofline": round(p50[mn_best] / roofline_ms, 3),
         }
@@ -221,6 +230,8 @@ def main(argv=None) -> int:
               f"{ratios['shipped_int8_over_shipped_fp32_cpu']}")
         print(f"INT8 --approx-selu / FP32 shipped: p50 {ratios['approx_selu_int8_over_shipped_fp32_p50']}, min "
               f"{ratios['approx_selu_int8_over_shipped_fp32_min']}, CPU time {ratios['approx_selu_int8_over_shipped_fp32_cpu']}")
+        print(f"row-phase interleave / DepthToSpace: INT8 p50 {ratios['row_phases_over_d2s_int8_p50']}, "
+              f"--approx-selu p50 {ratios['row_phases_over_d2s_approx_selu_p50']}")
         print(f"FP32/roofline {ratios['fp32_over_roofline']} (target <= 2.5); best form/roofline "
               f"{ratios['best_over_roofline']}; shipped FP32 min/roofline {ratios['fp32_over_roofline_min']}")
         if "erfnet_over_mininet_best_forms" in ratios:
