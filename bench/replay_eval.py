@@ -1,6 +1,7 @@
 """The paper's keyframe evaluation (Fig. 6) on the shared recordings, all modes at equal budgets.
 
     python bench/replay_eval.py --model M.onnx [--only text,icdar-pan,euroc,motion,hover] [--folds N] [--out bench/out/replay_eval.json]
+    python bench/replay_eval.py --summarise A.json B.json     (runs split over processes, counted as one family)
 
 Per recording: words Tesseract reads on the keyframes (recall of a word list where the recording
 has known text) and ORB bag-of-words place recognition of held-back query frames (scored with the
@@ -29,6 +30,7 @@ sys.path.insert(0, str(REPO))
 
 from edge.evaluation.experiment import evaluate_recording  # noqa: E402
 from edge.evaluation.ocr import tesseract_available  # noqa: E402
+from edge.evaluation.place import holm  # noqa: E402
 from edge.keyframes import BRIGHTNESS_SCORES, DEFAULT_BRIGHTNESS, SelectorConfig, VisualTriggerConfig  # noqa: E402
 from edge.replay.source import open_recording  # noqa: E402
 from edge.segmenter import Segmenter  # noqa: E402
@@ -166,9 +168,35 @@ def _print_vs_base(rows, metric: str, digits: int, mark_better: bool = False) ->
         print(f"    {row['budget']:>4g}%  " + "  ".join(parts))
 
 
+def _print_family(results: dict, mode: str = "full") -> None:
+    """``mode`` vs base over every cell of the run (recording x metric x budget): how many cells
+    read worse at 95 % each, how many that is by luck alone, and which survive Holm's correction.
+    Cells where not one item differs (e.g. both sets recognise every query) cannot be worse and
+    are left out, so they do not dilute the correction."""
+    fams = {"place": [], "text": []}
+    for name, ev in results.items():
+        for key, metric in (("place", "top1"), ("place_verified", "top1"), ("ocr", "mean_recall")):
+            for row in ev.get(key, {}).get("budgets", []):
+                d = row.get("vs_base", {}).get(mode, {}).get(metric)
+                if d is not None and "p_worse" in d and not (d["lo"] == d["hi"] == d["delta"] == 0.0):
+                    fams["text" if key == "ocr" else "place"].append((f"{name} {key} {row['budget']:g}%", d))
+    if not any(fams.values()):
+        print(f"  {mode} vs base: no cell with a p-value (results written before p_worse existed?)")
+    for fam, cells in fams.items():
+        if not cells:
+            continue
+        raw = [c for c, d in cells if d["hi"] < 0]
+        kept = [c for (c, _), r in zip(cells, holm([d["p_worse"] for _, d in cells])) if r]
+        print(f"  {mode} vs base, {fam}: {len(cells)} cells; worse at 95 % each: {len(raw)} "
+              f"({', '.join(raw) or 'none'}; by luck alone about {0.025 * len(cells):.1f} if nothing differed); "
+              f"worse after Holm over the {len(cells)} cells: {', '.join(kept) or 'none'}")
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--model", required=True)
+    ap.add_argument("--model")
+    ap.add_argument("--summarise", nargs="+", metavar="JSON",
+                    help="no evaluation: the family summary over the recordings of these --out files together")
     ap.add_argument("--only", default="text,icdar-pan,euroc,motion,hover")
     ap.add_argument("--budgets", default="100,50,20")
     ap.add_argument("--max-window", type=int, default=64)
@@ -184,6 +212,15 @@ def main() -> int:
                     help="held-back query sets per recording (0: all without OCR, 3 with OCR)")
     ap.add_argument("--out", default=str(REPO / "bench" / "out" / "replay_eval.json"))
     args = ap.parse_args()
+    if args.summarise:
+        merged = {}
+        for f in args.summarise:
+            merged.update(json.loads(Path(f).read_text())["results"])
+        print(f"recordings: {', '.join(merged)}")
+        _print_family(merged)
+        return 0
+    if not args.model:
+        ap.error("--model is required (unless --summarise)")
     cv2.setNumThreads(1)
     if not DATA.is_dir():
         print(f"shared data not found at {DATA}", file=sys.stderr)
@@ -247,6 +284,8 @@ def main() -> int:
             same = {m: len(set(sets[m]) & set(sets["base"])) for m in modes if m != "base"}
             print(f"    {b:>4g}% (fold 0): keyframes equal to base: " + ", ".join(f"{m} {v}/{len(sets['base'])}"
                                                                       for m, v in same.items()))
+    print("\n== the whole run, one family of comparisons per metric kind")
+    _print_family(results)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({"model": args.model, "results": results}, indent=1))

@@ -138,9 +138,21 @@ def test_paired_difference_interval_separates_a_real_gap_from_luck():
     noisy[flip] = ~noisy[flip]
     d = paired_difference(noisy, base)
     assert d["lo"] < 0 < d["hi"]  # a few flips either way is not a difference
+    assert d["p_worse"] > 0.025 and same["p_worse"] == 1.0
     worse = base & (rng.random(200) < 0.6)  # loses ~40 % of the hits
     d = paired_difference(worse, base)
-    assert d["hi"] < 0 and d["lo"] <= d["delta"] <= d["hi"]
+    assert d["hi"] < 0 and d["lo"] <= d["delta"] <= d["hi"] and d["p_worse"] < 0.001
+
+
+def test_holm_counts_the_cells_of_a_table():
+    from edge.evaluation.place import holm
+    # one borderline cell among 30 is what luck gives; a clear loss survives the count
+    assert holm([0.02] + [0.5] * 29) == [False] * 30
+    assert holm([0.02]) == [True]
+    assert holm([0.0001, 0.02] + [0.5] * 28) == [True] + [False] * 29
+    # step-down: the second-smallest is tested against alpha / (m - 1)
+    assert holm([0.004, 0.012, 0.9], alpha=0.025) == [True, True, False]
+    assert holm([]) == []
 
 
 def test_orb_vocabulary_recognises_places():

@@ -173,14 +173,32 @@ def retrieval_accuracy(query_frames: list[int], query_vecs: np.ndarray, db_frame
 
 
 def paired_difference(a: np.ndarray, b: np.ndarray, boot: int = 4000, seed: int = 0) -> dict:
-    """Mean of a − b over paired items (the same queries) with a 95 % bootstrap interval.
+    """Mean of a − b over paired items (the same queries) with a 95 % bootstrap interval, and
+    ``p_worse``: the share of bootstrap means ≥ 0, a one-sided p-value for "a is worse than b"
+    (below 0.025 exactly when the whole interval is below 0).
 
     With ~100 queries one query is 1 point of accuracy: the interval says whether a gap between
     two keyframe sets is more than the luck of which queries happen to match."""
     d = np.asarray(a, np.float64) - np.asarray(b, np.float64)
     if d.size == 0:
-        return {"delta": 0.0, "lo": 0.0, "hi": 0.0}
+        return {"delta": 0.0, "lo": 0.0, "hi": 0.0, "p_worse": 1.0}
     rng = np.random.default_rng(seed)
     means = d[rng.integers(0, d.size, (boot, d.size))].mean(axis=1)
     lo, hi = np.percentile(means, [2.5, 97.5])
-    return {"delta": float(d.mean()), "lo": float(lo), "hi": float(hi)}
+    return {"delta": float(d.mean()), "lo": float(lo), "hi": float(hi), "p_worse": float(np.mean(means >= 0))}
+
+
+def holm(pvalues, alpha: float = 0.025) -> list[bool]:
+    """Holm's step-down test over a family of one-sided p-values: which hypotheses are rejected
+    with the chance of any false rejection in the family at most ``alpha``.
+
+    A table of many cells, each tested at 2.5 % one-sided, shows about one "worse" cell in 40 by
+    luck alone when nothing differs; this says which losses survive counting the cells."""
+    p = np.asarray(pvalues, np.float64)
+    order = np.argsort(p, kind="stable")
+    reject = np.zeros(p.size, bool)
+    for rank, i in enumerate(order):
+        if p[i] > alpha / (p.size - rank):
+            break
+        reject[i] = True
+    return reject.tolist()
