@@ -264,29 +264,10 @@ def convtranspose_to_subpixel(model: onnx.ModelProto, only=None, keep_output_lay
             continue
         bias = gr.value(node.input[2]) if len(node.input) > 2 and node.input[2] else None
         base = node.name or f"deconv{idx}"
-        if interleave == "row_phases":
-            nodes = _row_phase_nodes(gr, node, w, bias, base, out)
-            if nodes is None:
-                continue
-            new_nodes[id(node)] = nodes
-            dead.append(node)
-            dead += [s for s, _, _ in slices]
-            changed += 1
+        make = _row_phase_nodes if interleave == "row_phases" else _depth_to_space_nodes
+        nodes = make(gr, node, w, bias, base, out)
+        if nodes is None:
             continue
-        phase_outs, nodes = [], []
-        for phase, k, ph_pads in subpixel_weights(w):
-            wname = gr.add_init(f"{base}_{phase}_w", k)
-            inputs = [node.input[0], wname]
-            if bias is not None:
-                inputs.append(gr.add_init(f"{base}_{phase}_b", bias.astype(np.float32)))
-            o = gr.unique(f"{base}_{phase}_out")
-            nodes.append(helper.make_node("Conv", inputs, [o], name=gr.unique(f"{base}_{phase}"),
-                                          kernel_shape=list(k.shape[2:]), pads=ph_pads))
-            phase_outs.append(o)
-        cat = gr.unique(f"{base}_phases")
-        nodes.append(helper.make_node("Concat", phase_outs, [cat], name=gr.unique(f"{base}_cat"), axis=1))
-        nodes.append(helper.make_node("DepthToSpace", [cat], [out], name=gr.unique(f"{base}_d2s"),
-                                      blocksize=2, mode="DCR"))
         new_nodes[id(node)] = nodes
         dead.append(node)
         dead += [s for s, _, _ in slices]
@@ -302,6 +283,24 @@ def convtranspose_to_subpixel(model: onnx.ModelProto, only=None, keep_output_lay
         gr.g.node.extend(order)
         _drop_unused_initializers(model)
     return changed
+
+
+def _depth_to_space_nodes(gr: _Graph, node: onnx.NodeProto, w: np.ndarray, bias, base: str, out: str):
+    """The four phase Convs + Concat + DepthToSpace(DCR) replacing one deconvolution ``node``."""
+    phase_outs, nodes = [], []
+    for phase, k, ph_pads in subpixel_weights(w):
+        inputs = [node.input[0], gr.add_init(f"{base}_{phase}_w", k)]
+        if bias is not None:
+            inputs.append(gr.add_init(f"{base}_{phase}_b", bias.astype(np.float32)))
+        o = gr.unique(f"{base}_{phase}_out")
+        nodes.append(helper.make_node("Conv", inputs, [o], name=gr.unique(f"{base}_{phase}"),
+                                      kernel_shape=list(k.shape[2:]), pads=ph_pads))
+        phase_outs.append(o)
+    cat = gr.unique(f"{base}_phases")
+    nodes.append(helper.make_node("Concat", phase_outs, [cat], name=gr.unique(f"{base}_cat"), axis=1))
+    nodes.append(helper.make_node("DepthToSpace", [cat], [out], name=gr.unique(f"{base}_d2s"),
+                                  blocksize=2, mode="DCR"))
+    return nodes
 
 
 def _row_phase_nodes(gr: _Graph, node: onnx.NodeProto, w: np.ndarray, bias, base: str, out: str):
