@@ -66,6 +66,7 @@ def test_replay_writes_keyframes_jpegs_and_report(tmp_path):
     lines = [json.loads(x) for x in (out / "keyframes.jsonl").read_text().splitlines()]
     summary = json.loads((out / "summary.json").read_text())
     assert len(lines) == summary["selected_keyframes"] == summary["base_keyframes"] >= 3
+    assert (summary["brightness"], summary["new_content_only"]) == ("exposure", True)  # the run's own settings
     for k in lines:
         for key in ("frame", "t", "mode", "base_frame", "sc_quality", "sc_semantic", "pose"):
             assert key in k

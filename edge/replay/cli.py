@@ -190,6 +190,7 @@ def main(argv: list[str] | None = None) -> int:
             "input_size": list(segmenter.info.input_size), "threads": segmenter.threads},
         "model_frames": selector.model_frames, "model_calls": selector.model_calls,
         "latency_bound_frames": selector.latency_bound_frames, "max_window": args.max_window,
+        "brightness": args.brightness, "new_content_only": not args.paper_window,
         "cpu_ms_per_frame": round(1000 * cpu / n, 3), "wall_ms_per_frame": round(1000 * wall / n, 3),
         "stage_cpu_ms_per_frame": {k: round(v, 3) for k, v in selector.cost_per_frame_ms().items()},
         "tlog": None if poses is None else {"path": poses.path, "time_offset": args.time_offset,
