@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from edge.keyframes import BRIGHTNESS_SCORES, DEFAULT_BRIGHTNESS, MODES
 from edge.tomlfile import read_toml
 
 __all__ = ["ConfigError", "DaemonConfig", "load_config", "DEFAULT_CONFIG_PATH", "SAMPLES_DIR", "SCHEMA"]
@@ -56,16 +57,16 @@ SCHEMA: dict[str, dict[str, tuple[tuple[type, ...], Any, Any, str]]] = {
         "target_class": ((str,), "text", None, ""),
     },
     "selection": {
-        "mode": ((str,), "full", lambda v: v in ("base", "quality", "semantic", "full"),
-                 "one of base, quality, semantic, full"),
+        "mode": ((str,), "full", lambda v: v in MODES, f"one of {', '.join(MODES)}"),
         "trigger": ((str,), "visual", lambda v: v in ("visual", "pose", "both"), "one of visual, pose, both"),
         "fps": ((int, float), 0.0, _nonneg, ">= 0 (0 = the camera's rate)"),
         "max_window": ((int,), 30, _pos, "> 0"),
         "track_width": ((int,), 320, lambda v: v >= 32, ">= 32"),
         # false = the paper's candidate window as written (docs/keyframes.md, "New content only")
         "new_content_only": ((bool,), True, None, ""),
-        # exposure = mean lightness only; eq3 = the paper's formula (docs/keyframes.md, "Scores")
-        "brightness": ((str,), "exposure", lambda v: v in ("eq3", "exposure"), "one of eq3, exposure"),
+        # the selector's scores and default (docs/keyframes.md, "Scores")
+        "brightness": ((str,), DEFAULT_BRIGHTNESS, lambda v: v in BRIGHTNESS_SCORES,
+                       f"one of {', '.join(BRIGHTNESS_SCORES)}"),
         "t_min": ((int, float), 0.3, _pos, "> 0"),
         "r_min": ((int, float), 0.2, _pos, "> 0"),
         "min_interval_s": ((int, float), 0.0, _nonneg, ">= 0"),
