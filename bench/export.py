@@ -8,13 +8,15 @@ intra-op spinning setting. Models (same class count for MiniNet and ERFNet):
 - mininet fp32 +fusesep  shipped + the 3-channel separable conv fused into one dense conv
 - mininet fp32 +subpix   shipped + every ConvTranspose -> 4 phase Convs + DepthToSpace
 - mininet int8 shipped   export.pipeline.INT8_REWRITES, then the avx2 preset (U8S8, per-channel,
-                         reduce_range) (what model.int8.onnx ships)
+                         reduce_range), SELU exact (model.int8.onnx with --selu exact, or --selu auto
+                         without --val)
 - mininet int8 nosubpix  INT8 without the sub-pixel rewrite
 - mininet int8 d2s       INT8 with the sub-pixel phases interleaved by DepthToSpace (the form
                          shipped before the channels-last row-phase interleave)
 - mininet int8 nofusesep INT8 without the separable-conv fusion
-- mininet int8 approx-selu  shipped INT8 + --approx-selu (every SELU island -> a fitted
-                         QLinearLeakyRelu table; an approximation, opt-in, checked for accuracy)
+- mininet int8 approx-selu  shipped INT8 + the SELU approximation (every SELU island -> a fitted
+                         QLinearLeakyRelu table): model.int8.onnx of `edge-export --int8 --val DIR`
+                         (--selu auto, the default) when the accuracy gate accepts it, or --selu approx
 - erfnet fp32 / int8     same pipeline (the MiniNet rewrites find nothing to change in ERFNet)
 
 Each figure carries wall-clock p50/p90/min and the process CPU time per run: on a shared machine
@@ -83,7 +85,7 @@ def op_shares(path: Path, x: np.ndarray, runs: int = 10) -> dict[str, float]:
         if e.get("cat") == "Node" and e.get("name", "").endswith("_kernel_time"):
             agg[e["args"]["op_name"]] += e["dur"]
     tot = sum(agg.values()) or 1
-    return {k: round(100 * v / tot, 1) for k, v in agg.most_common(8)}
+    return {k: round(100 * v / tot, 1) for k, v in agg.most_common()}
 
 
 def main(argv=None) -> int:
@@ -228,10 +230,10 @@ def main(argv=None) -> int:
               f"{ratios['shipped_int8_over_shipped_fp32_p50']}")
         print(f"INT8/FP32 shipped on min latency {ratios['int8_over_fp32_min']}, on CPU time "
               f"{ratios['shipped_int8_over_shipped_fp32_cpu']}")
-        print(f"INT8 --approx-selu / FP32 shipped: p50 {ratios['approx_selu_int8_over_shipped_fp32_p50']}, min "
+        print(f"INT8 approx SELU (the --selu auto default when the gate accepts it) / FP32 shipped: p50 {ratios['approx_selu_int8_over_shipped_fp32_p50']}, min "
               f"{ratios['approx_selu_int8_over_shipped_fp32_min']}, CPU time {ratios['approx_selu_int8_over_shipped_fp32_cpu']}")
         print(f"row-phase interleave / DepthToSpace: INT8 p50 {ratios['row_phases_over_d2s_int8_p50']}, "
-              f"--approx-selu p50 {ratios['row_phases_over_d2s_approx_selu_p50']}")
+              f"approx SELU p50 {ratios['row_phases_over_d2s_approx_selu_p50']}")
         print(f"FP32/roofline {ratios['fp32_over_roofline']} (target <= 2.5); best form/roofline "
               f"{ratios['best_over_roofline']}; shipped FP32 min/roofline {ratios['fp32_over_roofline_min']}")
         if "erfnet_over_mininet_best_forms" in ratios:
@@ -246,6 +248,29 @@ def main(argv=None) -> int:
                                                   "mininet int8 approx-selu")}
         for k, v in results["op_shares_pct_spinning_off"].items():
             print(f"op shares {k}: {v}")
+        off = results["runs"].get("spinning_off")
+        if off:
+            # What no graph rewrite can remove: the time inside ORT's own Conv and Selu kernels (FP32)
+            # and QLinearConv kernels (INT8), at the measured p50. Everything else at zero cost would
+            # still leave these.
+            sh, lat = results["op_shares_pct_spinning_off"], off["latency"]
+            conv_selu = sum(sh["mininet fp32 shipped"].get(op, 0.0) for op in ("Conv", "FusedConv", "Selu"))
+            floors = {"fp32_conv_selu_share_pct": round(conv_selu, 1),
+                      "fp32_floor_over_roofline": round(conv_selu / 100 * lat["mininet fp32 shipped"]["p50_ms"]
+                                                        / off["roofline_ms"], 2)}
+            qconv = sh["mininet int8 approx-selu"].get("QLinearConv", 0.0)
+            er = [v["p50_ms"] for k, v in lat.items() if k.startswith("erfnet")]
+            if er and qconv:
+                floors["int8_approx_qlinearconv_share_pct"] = round(qconv, 1)
+                floors["erfnet_over_mininet_ceiling"] = round(
+                    min(er) / (qconv / 100 * lat["mininet int8 approx-selu"]["p50_ms"]), 2)
+            off["floors"] = floors
+            print(f"FP32 floor: Conv+Selu kernels alone are {floors['fp32_conv_selu_share_pct']} % of the shipped "
+                  f"FP32 time = {floors['fp32_floor_over_roofline']} x roofline (target <= 2.5)")
+            if "erfnet_over_mininet_ceiling" in floors:
+                print(f"ERFNet ratio ceiling: MiniNet INT8 approx SELU's QLinearConv kernels alone "
+                      f"({floors['int8_approx_qlinearconv_share_pct']} %) leave ERFNet/MiniNet at most "
+                      f"{floors['erfnet_over_mininet_ceiling']} (target >= 8)")
 
     if trained and not args.no_accuracy and (SHARED / "icdar2015").is_dir():
         from mininet.evaluation import evaluate_folder

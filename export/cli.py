@@ -43,9 +43,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--auto-exclude", type=int, default=4, metavar="N",
                    help="while the accuracy gate fails, keep up to N more nodes FP32, worst per-layer "
                         "quantization error first, re-checking the gate each time (default 4; 0: off)")
-    p.add_argument("--approx-selu", action="store_true",
-                   help="INT8 only: replace each SELU (FP32 between Q/DQ) by a per-node fitted LeakyRelu that ORT "
-                        "runs as one uint8 lookup (faster; an approximation, checked by the accuracy gate)")
+    from export.pipeline import SELU_MODES
+
+    p.add_argument("--selu", choices=SELU_MODES,
+                   help="INT8 SELU: 'approx' replaces each SELU (FP32 between Q/DQ) by a per-node fitted LeakyRelu "
+                        "that ORT runs as one uint8 lookup (~1.7x faster INT8; an approximation), 'exact' keeps the "
+                        "float Selu; 'auto' (default) takes the approximation when --val is given and it passes the "
+                        "accuracy gate, else exact")
+    p.add_argument("--approx-selu", dest="selu", action="store_const", const="approx",
+                   help=argparse.SUPPRESS)  # the name before --selu; same as --selu approx
     p.add_argument("--no-rewrites", action="store_true", help="ship the raw export (no graph rewrites)")
     p.add_argument("--latency-runs", type=int, default=30, help="runs per model for the quick latency (default 30)")
     return p
@@ -63,8 +69,8 @@ def main(argv: list[str] | None = None) -> int:
     from quantize.static import QuantizationError, calibration_options
 
     try:  # option values that would otherwise only fail after the slow export
-        if args.approx_selu and not args.int8:
-            raise ValueError("--approx-selu changes the INT8 model: it needs --int8")
+        if args.selu is not None and not args.int8:
+            raise ValueError(f"--selu {args.selu} changes the INT8 model: it needs --int8")
         if args.auto_exclude < 0:
             raise ValueError(f"--auto-exclude must be >= 0, got {args.auto_exclude}")
         if args.calib_percentile is not None:
@@ -82,7 +88,7 @@ def main(argv: list[str] | None = None) -> int:
         calib_count=args.calib_count, preset=args.preset, max_iou_drop=args.max_iou_drop, batch=args.batch,
         input_size=args.input_size, val=args.val, val_ids=args.val_ids, latency_runs=args.latency_runs,
         exclude_nodes=[n.strip() for n in args.exclude_nodes.split(",") if n.strip()],
-        auto_exclude=args.auto_exclude, approx_selu=args.approx_selu, calib_method=args.calib_method, calib_percentile=args.calib_percentile,
+        auto_exclude=args.auto_exclude, selu=args.selu or "auto", calib_method=args.calib_method, calib_percentile=args.calib_percentile,
         rewrites=[] if args.no_rewrites else None, int8_rewrites=[] if args.no_rewrites else None,
         log=lambda msg: print(f"edge-export: {msg}", flush=True),
     )

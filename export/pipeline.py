@@ -26,7 +26,8 @@ from export.onnx_export import (
 from export.parity import ARGMAX_AGREEMENT_MIN, compare_logits, onnx_logits, torch_logits
 from export.rewrites import apply_rewrites
 
-__all__ = ["ExportOptions", "GateFailed", "run_export", "FP32_REWRITES", "INT8_REWRITES", "REWRITE_TOLERANCE"]
+__all__ = ["ExportOptions", "GateFailed", "run_export", "FP32_REWRITES", "INT8_REWRITES", "REWRITE_TOLERANCE",
+           "SELU_MODES"]
 
 # Rewrites kept for each precision, each measured side by side (docs/export.md, bench/export.py).
 # FP32: folding the crop into ConvTranspose pads pays; fusing the 3-channel separable conv is
@@ -39,6 +40,10 @@ FP32_REWRITES = ["fold_crop_into_convtranspose"]
 INT8_REWRITES = ["fold_crop_into_convtranspose", "fuse_separable", "convtranspose_to_row_phases_hidden"]
 # Rewrites only reorder float sums; the bound is relative to the largest logit.
 REWRITE_TOLERANCE = 1e-4
+# INT8 SELU: "approx" turns each SELU island into a fitted uint8 lookup (quantize.selu_approx,
+# ~1.7x faster INT8), "exact" keeps ORT's float Selu between Q/DQ, "auto" takes the approximation
+# only where the accuracy gate can accept it (--val given) and falls back to exact when it fails.
+SELU_MODES = ("auto", "approx", "exact")
 
 
 class GateFailed(RuntimeError):
@@ -68,7 +73,7 @@ class ExportOptions:
     auto_exclude: int = 4               # at most this many more nodes kept FP32 while the gate fails
     calib_method: str | None = None     # None: the preset's
     calib_percentile: float | None = None
-    approx_selu: bool = False           # INT8 only: SELU islands -> fitted QLinearLeakyRelu tables
+    selu: str = "auto"                  # INT8 only: one of SELU_MODES
     rewrites: list[str] | None = None   # None: FP32_REWRITES
     int8_rewrites: list[str] | None = None
     log: Any = print
@@ -271,6 +276,12 @@ def _int8_stage(opts, meta, model, raw, x_check, raw_ref, input_size, batch, fee
     fp32_acc: dict | None = None
     sensitivity: dict | None = None     # measured once, when the gate first fails
     ranked: list[dict] = []
+    if opts.selu not in SELU_MODES:
+        raise ValueError(f"--selu must be one of {', '.join(SELU_MODES)}, got {opts.selu!r}")
+    approx = opts.selu == "approx" or (opts.selu == "auto" and opts.val is not None)
+    if opts.selu == "auto" and not approx:
+        log("int8: SELU kept exact: the SELU approximation is only taken where the accuracy gate can accept it "
+            "(give --val, or --selu approx)")
     with tempfile.TemporaryDirectory(prefix="edge-export-") as td:
         td = Path(td)
         src = save_model(src_model, td / "int8-source.onnx")
@@ -281,12 +292,13 @@ def _int8_stage(opts, meta, model, raw, x_check, raw_ref, input_size, batch, fee
             qinfo = quantize_model(src, out_k, calib, preset, nodes_to_exclude=excluded, preprocessed=pre,
                                    calibration_method=opts.calib_method, percentile=opts.calib_percentile,
                                    calibration_cache=cache)
-            if opts.approx_selu:
+            if approx:
                 from quantize.selu_approx import approximate_selu
                 qinfo["selu_approximation"] = approximate_selu(out_k, out_k, calib)
+            qinfo["selu"] = "approx" if approx else "exact"
             q = onnx.load(str(out_k))
             extra_meta = {"quantization_preset": preset.name}
-            if opts.approx_selu:
+            if approx:
                 extra_meta["selu_approximation"] = "leakyrelu-fitted"
             set_metadata(q, build_metadata(meta, input_size, "int8") | extra_meta)
             onnx.checker.check_model(q)
@@ -302,9 +314,14 @@ def _int8_stage(opts, meta, model, raw, x_check, raw_ref, input_size, batch, fee
                    "accuracy": acc}
             attempts.append(att)
             if acc is not None:
-                log(f"int8 attempt {k + 1}: {len(excluded)} node(s) kept FP32"
+                log(f"int8 attempt {k + 1}: SELU {qinfo['selu']}, {len(excluded)} node(s) kept FP32"
                     f"{' (' + ', '.join(excluded) + ')' if excluded else ''}: text IoU {acc['iou']:.2f} % "
                     f"(drop {drop:.2f} points)")
+            if approx and opts.selu == "auto" and att["passed"] is False:
+                log("int8: the SELU approximation fails the accuracy gate; quantizing again with exact SELU")
+                att["next"] = {"selu": "exact"}
+                approx = False
+                continue
             added = len(excluded) - len(opts.exclude_nodes)
             if acc is None or att["passed"] or added >= opts.auto_exclude:
                 break
@@ -335,15 +352,17 @@ def _int8_stage(opts, meta, model, raw, x_check, raw_ref, input_size, batch, fee
                               quantized_op_types=best["qinfo"]["op_types_quantized"], excluded=best["excluded"])
         except Exception as e:  # debugging aid: never fails the export
             le = {"error": f"{type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}"}
+    report["selu_mode"] = opts.selu
     report["int8"] = {"path": str(int8_path), "size_mb": _file_mb(int8_path), **best["qinfo"]}
     if opts.val is not None and (opts.auto_exclude or len(attempts) > 1):
         report["int8"]["auto_exclude"] = {
             "max_nodes": opts.auto_exclude, "chosen_attempt": attempts.index(best) + 1,
             **({"sensitivity": {"baseline_sqnr_db": sensitivity["baseline_sqnr_db"], "images": sensitivity["images"],
                                 "top": sensitivity["ranking"][:8]}} if sensitivity else {}),
-            "attempts": [{"excluded": a["excluded"], "int8_iou": a["int8_iou"],
+            "attempts": [{"selu": a["qinfo"]["selu"], "excluded": a["excluded"], "int8_iou": a["int8_iou"],
                           "text_iou_drop_points": a["text_iou_drop_points"], "passed": a["passed"],
-                          **({"then_excluded": a["next"]} if "next" in a else {})} for a in attempts]}
+                          **({"then_exact_selu": True} if a.get("next") == {"selu": "exact"} else
+                             {"then_excluded": a["next"]} if "next" in a else {})} for a in attempts]}
     report["layer_error"] = le
     log(f"wrote {int8_path} ({report['int8']['size_mb']} MB)")
     report["coverage"] = int8_coverage(int8_path)

@@ -61,29 +61,36 @@ def to_markdown(r: dict) -> str:
                 f"{q['op_types_quantized']}; excluded nodes {q['nodes_excluded'] or 'none'}.", ""]
         sa = q.get("selu_approximation")
         if sa:
-            out += [f"SELU approximation (`--approx-selu`): {sa['nodes']} SELU islands (DQ → Selu → Q) rewritten to "
+            out += [f"SELU approximation (`--selu {r.get('selu_mode', 'approx')}`): {sa['nodes']} SELU islands (DQ → Selu → Q) rewritten to "
                     "DQ(scale·γ) → LeakyRelu(s) → Q, which ORT fuses into QLinearLeakyRelu (one uint8 table); s "
                     "and the floor fitted per node on the calibration images. Output-code RMS error vs the float SELU: mean "
                     f"{sa.get('mean_rms_code_error')}, worst {sa.get('max_rms_code_error')} codes. This is an "
                     "approximation of the trained network: the accuracy gate below is what accepts it.", ""]
+        elif q.get("selu") == "exact":
+            out += [f"SELU exact (`--selu {r.get('selu_mode', 'exact')}`): each SELU runs as ORT's float Selu between "
+                    "a DequantizeLinear and a QuantizeLinear"
+                    + (" (no --val: the approximation is only taken where the accuracy gate can accept it)."
+                       if r.get("selu_mode") == "auto" and "accuracy" in r and "skipped" in r["accuracy"] else "."), ""]
         ae = q.get("auto_exclude")
         if ae and len(ae["attempts"]) == 1 and ae["attempts"][0]["passed"]:
             out += [f"Automatic exclusion (`--auto-exclude {ae['max_nodes']}`): not needed, the first attempt "
                     "passed the accuracy gate.", ""]
         elif ae:
-            out += [f"Automatic exclusion (`--auto-exclude {ae['max_nodes']}`): while the accuracy gate failed, the "
-                    "quantized node whose FP32 form alone raised the INT8 logits' SQNR (vs FP32, on calibration "
+            fell_back = any(a.get("then_exact_selu") for a in ae["attempts"])
+            out += [f"Automatic exclusion (`--auto-exclude {ae['max_nodes']}`): while the accuracy gate failed, "
+                    + ("first the SELU approximation was dropped (`--selu auto`), then " if fell_back else "")
+                    + "the quantized node whose FP32 form alone raised the INT8 logits' SQNR (vs FP32, on calibration "
                     "images) most was kept FP32, and the model re-quantized and re-checked. Attempt "
                     f"{ae['chosen_attempt']} is shipped.", "",
-                    _row("attempt", "nodes kept FP32", "INT8 text IoU %", "drop (points)", "gate", "then kept FP32 (why)"),
-                    _row(*["---"] * 6)]
+                    _row("attempt", "SELU", "nodes kept FP32", "INT8 text IoU %", "drop (points)", "gate", "then"),
+                    _row(*["---"] * 7)]
             base = ae.get("sensitivity", {}).get("baseline_sqnr_db")
             for i, a in enumerate(ae["attempts"], 1):
                 nxt = a.get("then_excluded")
-                why = (f"{nxt['node']} ({nxt['op_type']}): logits SQNR {base} → {nxt['sqnr_db']} dB alone in FP32"
-                       if nxt else "")
-                out.append(_row(i, ", ".join(a["excluded"]) or "none", a["int8_iou"], a["text_iou_drop_points"],
-                                "pass" if a["passed"] else "FAIL", why))
+                why = (f"keep {nxt['node']} ({nxt['op_type']}) FP32: logits SQNR {base} → {nxt['sqnr_db']} dB alone "
+                       "in FP32" if nxt else "exact SELU" if a.get("then_exact_selu") else "")
+                out.append(_row(i, a.get("selu", "exact"), ", ".join(a["excluded"]) or "none", a["int8_iou"],
+                                a["text_iou_drop_points"], "pass" if a["passed"] else "FAIL", why))
             out.append("")
         if "rewrites_int8_source" in r:
             rs = r["rewrites_int8_source"]

@@ -63,8 +63,9 @@ def _one_line_error(capsys, *words):
 @pytest.fixture(scope="module")
 def int8_run(work):
     out = work["root"] / "out-int8"
-    rc = main([str(work["ckpt"]), "-o", str(out), "--int8", "--calib", str(work["calib"]), "--calib-count", "4",
-               "--val", str(work["val"]), "--val-ids", "1-2", "--input-size", SIZE, "--latency-runs", "10"])
+    rc = main([str(work["ckpt"]), "-o", str(out), "--int8", "--selu", "exact", "--calib", str(work["calib"]),
+               "--calib-count", "4", "--val", str(work["val"]), "--val-ids", "1-2", "--input-size", SIZE,
+               "--latency-runs", "10"])
     return rc, out
 
 
@@ -125,9 +126,10 @@ def test_int8_export_writes_both_models_and_reports(work, int8_run):
 def test_accuracy_gate_failure_exits_nonzero_and_keeps_the_report(work, int8_run, capsys):
     out = work["root"] / "out-gate"
     excluded = work.get("suggested") or []
-    rc = main([str(work["ckpt"]), "-o", str(out), "--int8", "--calib", str(work["calib"]), "--calib-count", "2",
-               "--val", str(work["val"]), "--val-ids", "1-2", "--input-size", SIZE, "--latency-runs", "10",
-               "--max-iou-drop", "-1000", "--exclude-nodes", ",".join(excluded), "--auto-exclude", "0"])
+    rc = main([str(work["ckpt"]), "-o", str(out), "--int8", "--selu", "exact", "--calib", str(work["calib"]),
+               "--calib-count", "2", "--val", str(work["val"]), "--val-ids", "1-2", "--input-size", SIZE,
+               "--latency-runs", "10", "--max-iou-drop", "-1000", "--exclude-nodes", ",".join(excluded),
+               "--auto-exclude", "0"])
     assert rc == 3
     _one_line_error(capsys, "accuracy gate failed", "--max-iou-drop")
     rep = json.loads((out / "export-report.json").read_text())
@@ -144,9 +146,9 @@ def test_auto_exclude_keeps_the_most_sensitive_nodes_fp32_until_the_gate_passes_
     # An unreachable gate: the loop must run its N rounds, each adding the node measured to cost
     # the logits most, re-quantizing and re-checking; the best attempt ships and the report says why.
     out = work["root"] / "out-auto"
-    rc = main([str(work["ckpt"]), "-o", str(out), "--int8", "--calib", str(work["calib"]), "--calib-count", "4",
-               "--val", str(work["val"]), "--val-ids", "1-2", "--input-size", SIZE, "--latency-runs", "10",
-               "--max-iou-drop", "-1000", "--auto-exclude", "2"])
+    rc = main([str(work["ckpt"]), "-o", str(out), "--int8", "--selu", "exact", "--calib", str(work["calib"]),
+               "--calib-count", "4", "--val", str(work["val"]), "--val-ids", "1-2", "--input-size", SIZE,
+               "--latency-runs", "10", "--max-iou-drop", "-1000", "--auto-exclude", "2"])
     assert rc == 3
     _one_line_error(capsys, "accuracy gate failed", "--auto-exclude 2 tried 2 node(s) in FP32")
     rep = json.loads((out / "export-report.json").read_text())
@@ -171,7 +173,7 @@ def test_auto_exclude_keeps_the_most_sensitive_nodes_fp32_until_the_gate_passes_
 @pytest.mark.slow
 def test_approx_selu_turns_every_selu_island_into_a_uint8_lookup(work, int8_run):
     out = work["root"] / "out-approx"
-    rc = main([str(work["ckpt"]), "-o", str(out), "--int8", "--approx-selu", "--calib", str(work["calib"]),
+    rc = main([str(work["ckpt"]), "-o", str(out), "--int8", "--selu", "approx", "--calib", str(work["calib"]),
                "--calib-count", "4", "--val", str(work["val"]), "--val-ids", "1-2", "--input-size", SIZE,
                "--latency-runs", "10", "--max-iou-drop", "100"])
     assert rc == 0
@@ -185,7 +187,54 @@ def test_approx_selu_turns_every_selu_island_into_a_uint8_lookup(work, int8_run)
     assert all(0 < site["slope_over_alpha"] <= 1 for site in sa["sites"])
     q = onnx.load(str(out / "model.int8.onnx"))
     assert {p.key: p.value for p in q.metadata_props}["selu_approximation"] == "leakyrelu-fitted"
-    assert "SELU approximation (`--approx-selu`)" in (out / "export-report.md").read_text()
+    assert "SELU approximation (`--selu approx`)" in (out / "export-report.md").read_text()
+    assert rep["int8"]["selu"] == "approx"
+
+
+@pytest.mark.slow
+def test_selu_auto_takes_the_approximation_when_the_gate_accepts_it(work, int8_run):
+    out = work["root"] / "out-auto-pass"
+    rc = main([str(work["ckpt"]), "-o", str(out), "--int8", "--calib", str(work["calib"]), "--calib-count", "4",
+               "--val", str(work["val"]), "--val-ids", "1-2", "--input-size", SIZE, "--latency-runs", "10",
+               "--max-iou-drop", "100"])
+    assert rc == 0
+    rep = json.loads((out / "export-report.json").read_text())
+    assert rep["selu_mode"] == "auto" and rep["int8"]["selu"] == "approx"
+    assert "Selu" not in rep["coverage"]["fp32_by_op"]
+    assert [a["selu"] for a in rep["int8"]["auto_exclude"]["attempts"]] == ["approx"]
+
+
+@pytest.mark.slow
+def test_selu_auto_falls_back_to_exact_selu_before_excluding_nodes(work, int8_run, capsys):
+    # An unreachable gate: auto first drops the SELU approximation, then keeps nodes FP32.
+    out = work["root"] / "out-auto-fallback"
+    rc = main([str(work["ckpt"]), "-o", str(out), "--int8", "--calib", str(work["calib"]), "--calib-count", "4",
+               "--val", str(work["val"]), "--val-ids", "1-2", "--input-size", SIZE, "--latency-runs", "10",
+               "--max-iou-drop", "-1000", "--auto-exclude", "1"])
+    assert rc == 3
+    _one_line_error(capsys, "accuracy gate failed")
+    rep = json.loads((out / "export-report.json").read_text())
+    attempts = rep["int8"]["auto_exclude"]["attempts"]
+    assert [(a["selu"], len(a["excluded"])) for a in attempts] == [("approx", 0), ("exact", 0), ("exact", 1)]
+    assert attempts[0]["then_exact_selu"] is True and "then_excluded" in attempts[1]
+    chosen = attempts[rep["int8"]["auto_exclude"]["chosen_attempt"] - 1]
+    assert rep["int8"]["selu"] == chosen["selu"]
+    md = (out / "export-report.md").read_text()
+    assert "first the SELU approximation was dropped (`--selu auto`)" in md
+
+
+@pytest.mark.slow
+def test_selu_auto_without_validation_keeps_selu_exact(work, tmp_path, capsys):
+    out = tmp_path / "out-auto-noval"
+    rc = main([str(work["ckpt"]), "-o", str(out), "--int8", "--calib", str(work["calib"]), "--calib-count", "2",
+               "--input-size", SIZE, "--latency-runs", "10"])
+    assert rc == 0
+    assert "SELU kept exact" in capsys.readouterr().out
+    rep = json.loads((out / "export-report.json").read_text())
+    assert rep["int8"]["selu"] == "exact" and "selu_approximation" not in rep["int8"]
+    assert rep["coverage"]["fp32_by_op"].get("Selu", 0) > 0
+    q = onnx.load(str(out / "model.int8.onnx"))
+    assert "selu_approximation" not in {p.key for p in q.metadata_props}
 
 
 @pytest.mark.slow
@@ -235,7 +284,8 @@ def test_size_not_divisible_by_64(work, tmp_path, capsys):
     (["--batch", "zero"], ["--batch"]),
     (["--int8", "--calib-method", "percentile", "--calib-percentile", "20"], ["calibration percentile", "20"]),
     (["--auto-exclude", "-1"], ["--auto-exclude must be >= 0"]),
-    (["--approx-selu"], ["--approx-selu", "needs --int8"]),
+    (["--selu", "approx"], ["--selu approx", "needs --int8"]),
+    (["--approx-selu"], ["--selu approx", "needs --int8"]),
     (["--int8", "--calib", "/nonexistent/calib"], ["calibration source not found"]),
 ])
 def test_bad_options_fail_with_one_line(work, tmp_path, capsys, args, words):
