@@ -105,7 +105,7 @@ def test_resume_with_weight_average_is_exact_and_ships_the_average(tmp_path):
 
 
 @pytest.mark.parametrize("recipe", ["mininet-text.toml", "mininet-text-finetune.toml", "mininet-text-iou.toml",
-                                    "mininet-text-small-words.toml"])
+                                    "mininet-text-small-words.toml", "mininet-text-nodropout.toml"])
 def test_shipped_recipe_parses_and_keeps_test_images_out(recipe):
     c = load_config(REPO / "configs" / recipe)
     assert 0 < c["train"]["lr"] <= 1e-3 and c["model"]["input_size"] == [512, 256]
@@ -118,6 +118,21 @@ def test_shipped_recipe_parses_and_keeps_test_images_out(recipe):
         if src.get("vocab_ids"):
             used |= parse_id_ranges(src["vocab_ids"])
     assert used and not used & set(range(201, 251))
+
+
+def test_model_dropout_option_sets_the_training_rate_and_rejects_what_cannot_apply():
+    from mininet.train.loop import _model_options
+    from mininet.models import get_model
+
+    net = get_model("mininet", 2, **_model_options({"arch": "mininet", "dropout": 0.0}))
+    rates = {m.p for m in net.modules() if isinstance(m, torch.nn.AlphaDropout)}
+    assert rates == {0.0}
+    assert {m.p for m in get_model("mininet", 2, **_model_options({"arch": "mininet", "dropout": None})).modules()
+            if isinstance(m, torch.nn.AlphaDropout)} == {0.25}
+    with pytest.raises(ValueError, match="not an option of erfnet"):
+        _model_options({"arch": "erfnet", "dropout": 0.1})
+    with pytest.raises(ValueError, match=r"in \[0, 1\)"):
+        _model_options({"arch": "mininet", "dropout": 1.5})
 
 
 def test_tiny_run_writes_checkpoints_log_and_curve(tmp_path):

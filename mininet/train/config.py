@@ -18,7 +18,7 @@ __all__ = ["DEFAULTS", "load_config", "merge_config", "apply_overrides", "resolv
 DEFAULTS: dict[str, Any] = {
     "name": "mininet-text",
     "model": {"arch": "mininet", "num_classes": 2, "class_names": ["background", "text"],
-              "input_size": [512, 256]},
+              "input_size": [512, 256], "dropout": None},   # None: the architecture's own rate
     "data": {"seed": 0, "train": [], "val": None, "val_limit": 0},
     "augment": {},
     "train": {

@@ -69,6 +69,23 @@ def hardware_description(device: torch.device) -> str:
 
 
 @torch.no_grad()
+def _model_options(mcfg: dict) -> dict:
+    """Training-time architecture options from [model]: ``dropout`` (None keeps the architecture's
+    rate; dropout is off at inference, so checkpoints stay interchangeable)."""
+    if mcfg.get("dropout") is None:
+        return {}
+    import inspect
+
+    from mininet.models import MODELS
+    rate = float(mcfg["dropout"])
+    if not 0.0 <= rate < 1.0:
+        raise ValueError(f"model.dropout must be in [0, 1), got {rate}")
+    builder = MODELS.get(str(mcfg["arch"]).lower())
+    if builder is not None and "dropout" not in inspect.signature(builder).parameters:
+        raise ValueError(f"model.dropout is not an option of {mcfg['arch']}")
+    return {"dropout": rate}
+
+
 def validate(model: torch.nn.Module, source, size: tuple[int, int], num_classes: int, device,
              limit: int = 0, class_names: list[str] | None = None) -> dict[str, Any]:
     """Same protocol as ``edge-eval-seg``: predict at the input size, resize the labels back to the
@@ -227,7 +244,7 @@ def train(config: dict, out_dir: str | Path, resume: str | Path | None = None,
         raise ValueError(f"model.class_names has {len(class_names)} names for {num_classes} classes")
 
     torch.manual_seed(int(tcfg["seed"]))
-    model = get_model(mcfg["arch"], num_classes).to(device)
+    model = get_model(mcfg["arch"], num_classes, **_model_options(mcfg)).to(device)
     opt = torch.optim.Adam(model.parameters(), lr=float(tcfg["lr"]))
     lr_at = lambda it: poly_lr(it, iterations, float(tcfg["lr"]), float(tcfg["lr_min"]), float(tcfg["poly_power"]))  # noqa: E731
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda it: lr_at(it) / float(tcfg["lr"]))
