@@ -247,9 +247,11 @@ def _op_counts(model: onnx.ModelProto) -> dict[str, int]:
 
 def _int8_stage(opts, meta, model, raw, x_check, raw_ref, input_size, batch, feed, report, failures,
                 latency_models, log) -> None:
-    """Quantize, then check the accuracy gate; while it fails and ``--auto-exclude`` allows, keep
-    the next quantized node in FP32, ranked by measured sensitivity (quantize.sensitivity: logits
-    SQNR gained with that node alone in FP32, on calibration images), and check again.
+    """Quantize, then check the accuracy gate. With ``--selu auto`` the first attempt approximates
+    SELU, and a failing gate first drops the approximation. While the gate still fails and
+    ``--auto-exclude`` allows, keep the next quantized node in FP32, ranked by measured sensitivity
+    (quantize.sensitivity: logits SQNR gained with that node alone in FP32, on calibration
+    images), and check again.
     Calibration runs once (its tensor ranges are cached); the best attempt is shipped."""
     from export.timing import make_session
     from quantize.calibration import load_calibration_images
