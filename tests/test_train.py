@@ -105,7 +105,8 @@ def test_resume_with_weight_average_is_exact_and_ships_the_average(tmp_path):
 
 
 @pytest.mark.parametrize("recipe", ["mininet-text.toml", "mininet-text-finetune.toml", "mininet-text-iou.toml",
-                                    "mininet-text-small-words.toml", "mininet-text-nodropout.toml"])
+                                    "mininet-text-small-words.toml", "mininet-text-nodropout.toml",
+                                    "mininet-text-more-synthetic.toml"])
 def test_shipped_recipe_parses_and_keeps_test_images_out(recipe):
     c = load_config(REPO / "configs" / recipe)
     assert 0 < c["train"]["lr"] <= 1e-3 and c["model"]["input_size"] == [512, 256]
