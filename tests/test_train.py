@@ -136,6 +136,21 @@ def test_model_dropout_option_sets_the_training_rate_and_rejects_what_cannot_app
         _model_options({"arch": "mininet", "dropout": 1.5})
 
 
+def test_validation_records_no_gradients_and_restores_training_mode(tmp_path):
+    from mininet.data.datasets import build_source
+    from mininet.models import MiniNet
+    from mininet.train.loop import validate
+
+    icdar = make_icdar_folder(tmp_path / "icdar", n=2, size=(256, 128))
+    net = MiniNet(2).train()
+    seen = []
+    net.register_forward_hook(lambda m, i, o: seen.append((torch.is_grad_enabled(), m.training)))
+    metrics = validate(net, build_source({"kind": "icdar2015", "path": str(icdar), "ids": "1-2"}), (128, 64), 2,
+                       torch.device("cpu"))
+    assert metrics["images"] == 2 and seen and all(g is False and t is False for g, t in seen)
+    assert net.training
+
+
 def test_tiny_run_writes_checkpoints_log_and_curve(tmp_path):
     cfg = load_config(write_recipe(tmp_path))
     out = tmp_path / "run"

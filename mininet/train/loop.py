@@ -7,6 +7,7 @@ iteration k and resuming gives the same weights as never stopping.
 
 from __future__ import annotations
 
+import inspect
 import json
 import math
 import os
@@ -27,7 +28,7 @@ from mininet.data.augment import AugmentConfig
 from mininet.data.datasets import MixtureDataset, build_source, median_frequency_weights
 from mininet.data.icdar2015 import IGNORE_INDEX
 from mininet.evaluation import SegmentationMetrics
-from mininet.models import get_model
+from mininet.models import MODELS, get_model
 from mininet.train.losses import segmentation_loss
 
 __all__ = ["train", "poly_lr", "validate", "hardware_description"]
@@ -68,15 +69,11 @@ def hardware_description(device: torch.device) -> str:
     return f"{cpu}, {torch.get_num_threads()} torch threads"
 
 
-@torch.no_grad()
 def _model_options(mcfg: dict) -> dict:
     """Training-time architecture options from [model]: ``dropout`` (None keeps the architecture's
     rate; dropout is off at inference, so checkpoints stay interchangeable)."""
     if mcfg.get("dropout") is None:
         return {}
-    import inspect
-
-    from mininet.models import MODELS
     rate = float(mcfg["dropout"])
     if not 0.0 <= rate < 1.0:
         raise ValueError(f"model.dropout must be in [0, 1), got {rate}")
@@ -86,6 +83,7 @@ def _model_options(mcfg: dict) -> dict:
     return {"dropout": rate}
 
 
+@torch.no_grad()
 def validate(model: torch.nn.Module, source, size: tuple[int, int], num_classes: int, device,
              limit: int = 0, class_names: list[str] | None = None) -> dict[str, Any]:
     """Same protocol as ``edge-eval-seg``: predict at the input size, resize the labels back to the
