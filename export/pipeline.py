@@ -140,6 +140,8 @@ def run_export(opts: ExportOptions) -> dict:
     input_size = tuple(opts.input_size) if opts.input_size else tuple(meta["input_size"])
     check_input_size(*input_size)
     batch, dynamic = _batch(opts.batch)
+    if opts.selu not in SELU_MODES:
+        raise ExportError(f"--selu must be one of {', '.join(SELU_MODES)}, got {opts.selu!r}")
     if opts.int8 and opts.calib is None:
         raise ExportError("--int8 needs --calib DIR_OR_VIDEO (real images to calibrate on)")
     if opts.int8 and not Path(opts.calib).exists():
@@ -278,8 +280,6 @@ def _int8_stage(opts, meta, model, raw, x_check, raw_ref, input_size, batch, fee
     fp32_acc: dict | None = None
     sensitivity: dict | None = None     # measured once, when the gate first fails
     ranked: list[dict] = []
-    if opts.selu not in SELU_MODES:
-        raise ValueError(f"--selu must be one of {', '.join(SELU_MODES)}, got {opts.selu!r}")
     approx = opts.selu == "approx" or (opts.selu == "auto" and opts.val is not None)
     if opts.selu == "auto" and not approx:
         log("int8: SELU kept exact: the SELU approximation is only taken where the accuracy gate can accept it "
