@@ -75,6 +75,18 @@ def test_glyph_mask_is_inside_box_mask():
             assert changed[gm == 1].mean() > 0.8
 
 
+def test_words_taller_than_the_image_are_skipped_not_an_error():
+    # heights up to 1.5x the output height: before the fix, _paste asked numpy for an empty range
+    gen = SynthTextGenerator(textured_backgrounds(), ["Hello", "EXIT"],
+                             config=SynthTextConfig(size=(256, 128), words=(2, 4), height=(40.0, 192.0)), seed=0)
+    shares = []
+    for i in range(24):
+        img, mask = gen[i]
+        assert img.shape == (128, 256, 3) and set(np.unique(mask)) <= {0, 1}
+        shares.append((mask == 1).mean())
+    assert max(shares) > 0.05  # the words that fit are still drawn
+
+
 def test_matplotlib_fonts_alone_suffice():
     fonts = find_fonts(system=False)
     assert any("DejaVuSans" in f for f in fonts)

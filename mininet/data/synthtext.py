@@ -283,7 +283,7 @@ class SynthTextGenerator:
         """Warp ``alpha`` (and ``colour_img`` if a real crop) onto ``img`` at a free random spot."""
         H, W = mask.shape
         h, w = alpha.shape
-        if w >= W * 0.95:
+        if w >= W * 0.95 or h >= H * 0.95:  # a word taller or wider than the image has no spot
             return False
         cx = rng.uniform(w / 2, W - w / 2)
         cy = rng.uniform(h / 2, H - h / 2)
