@@ -7,7 +7,7 @@ import json
 import sys
 
 from mininet.data.icdar2015 import parse_id_ranges
-from mininet.evaluation import evaluate_folder, parse_size
+from mininet.evaluation import compare_folder, evaluate_folder, parse_size
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -20,6 +20,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--input-size", metavar="WxH", help="model input size (default: the model's own)")
     ap.add_argument("--ids", metavar="RANGES", help="image ids to use, e.g. 201-250 (default: all)")
     ap.add_argument("--threads", type=int, default=None, help="CPU threads for inference")
+    ap.add_argument("--compare", metavar="MODEL_B",
+                    help="also evaluate MODEL_B on the same images and print B - A text IoU with a 95 %% "
+                         "paired bootstrap interval over images (is a new checkpoint really better?)")
+    ap.add_argument("--bootstrap", type=int, default=4000, metavar="N", help="bootstrap resamples for --compare")
     ap.add_argument("--progress", action="store_true", help="print progress to stderr")
     args = ap.parse_args(argv)
     try:
@@ -27,7 +31,13 @@ def main(argv: list[str] | None = None) -> int:
         ids = parse_id_ranges(args.ids)
         prog = (lambda i, n: print(f"\r{i}/{n}", end="" if i < n else "\n", file=sys.stderr, flush=True)) \
             if args.progress else None
-        result = evaluate_folder(args.model, args.folder, size, ids=ids, threads=args.threads, progress=prog)
+        if args.bootstrap < 100:
+            raise ValueError(f"--bootstrap {args.bootstrap}: use at least 100 resamples")
+        if args.compare:
+            result = compare_folder(args.model, args.compare, args.folder, size, ids=ids, threads=args.threads,
+                                    boot=args.bootstrap, progress=prog)
+        else:
+            result = evaluate_folder(args.model, args.folder, size, ids=ids, threads=args.threads, progress=prog)
     except (ValueError, TypeError) as e:
         print(f"edge-eval-seg: error: {e}", file=sys.stderr)
         return 2

@@ -23,7 +23,7 @@ from mininet.data.icdar2015 import IGNORE_INDEX, IcdarFolder
 
 __all__ = [
     "SegmentationMetrics", "Predictor", "TorchPredictor", "OnnxPredictor", "load_predictor",
-    "evaluate_folder", "parse_size",
+    "evaluate_folder", "compare_folder", "paired_iou_difference", "parse_size",
 ]
 
 
@@ -208,6 +208,51 @@ def load_predictor(model, input_size: tuple[int, int] | None = None, threads: in
     raise TypeError(f"evaluate: expected a checkpoint/ONNX path or an nn.Module, got {type(model).__name__}")
 
 
+def _image_counts(predictor: Predictor, data: IcdarFolder,
+                  progress: Callable[[int, int], None] | None = None) -> tuple[np.ndarray, float]:
+    """Per-image text (tp, fp, fn) pixel counts, shape (N, 3), and the seconds spent in inference."""
+    text_class = predictor.class_names.index("text") if "text" in predictor.class_names else 1
+    counts = np.zeros((len(data), 3), np.int64)
+    infer = 0.0
+    for k in range(len(data)):
+        image, target = data[k]
+        t = time.perf_counter()
+        labels = predictor.predict(image)
+        infer += time.perf_counter() - t
+        pred = (labels == text_class).astype(np.uint8)
+        pred = cv2.resize(pred, (image.shape[1], image.shape[0]), interpolation=cv2.INTER_NEAREST)
+        m = SegmentationMetrics(2)
+        m.update(pred, target)
+        b = m.binary(1)
+        counts[k] = (b["tp"], b["fp"], b["fn"])
+        if progress:
+            progress(k + 1, len(data))
+    return counts, infer
+
+
+def _summed(counts: np.ndarray) -> dict[str, float]:
+    tp, fp, fn = (float(v) for v in counts.sum(0)) if len(counts) else (0.0, 0.0, 0.0)
+    def pct(num, den):
+        return 100.0 * num / den if den > 0 else 0.0
+    return {"iou": pct(tp, tp + fp + fn), "precision": pct(tp, tp + fp), "recall": pct(tp, tp + fn),
+            "tp": int(tp), "fp": int(fp), "fn": int(fn)}
+
+
+def _result(predictor: Predictor, data: IcdarFolder, folder, counts: np.ndarray, infer: float,
+            t0: float) -> dict[str, Any]:
+    res = _summed(counts)
+    n = len(data)
+    return {
+        "iou": round(res["iou"], 3), "precision": round(res["precision"], 3), "recall": round(res["recall"], 3),
+        "images": n, "input_size": f"{predictor.input_size[0]}x{predictor.input_size[1]}",
+        "tp_pixels": res["tp"], "fp_pixels": res["fp"], "fn_pixels": res["fn"],
+        "folder": str(folder), "ids": f"{min(data.ids())}-{max(data.ids())}" if n else "",
+        "model": predictor.description,
+        "mean_inference_ms": round(1000.0 * infer / max(1, n), 2),
+        "seconds": round(time.perf_counter() - t0, 2),
+    }
+
+
 def evaluate_folder(model, folder: str | Path, input_size: tuple[int, int] | None = None, *,
                     ids: set[int] | None = None, threads: int | None = None, device: str = "cpu",
                     progress: Callable[[int, int], None] | None = None) -> dict[str, Any]:
@@ -220,28 +265,53 @@ def evaluate_folder(model, folder: str | Path, input_size: tuple[int, int] | Non
     """
     predictor = load_predictor(model, input_size, threads, device)
     data = IcdarFolder(folder, ids)
-    text_class = predictor.class_names.index("text") if "text" in predictor.class_names else 1
-    metrics = SegmentationMetrics(2)
     t0 = time.perf_counter()
-    infer = 0.0
-    for k in range(len(data)):
-        image, target = data[k]
-        t = time.perf_counter()
-        labels = predictor.predict(image)
-        infer += time.perf_counter() - t
-        pred = (labels == text_class).astype(np.uint8)
-        pred = cv2.resize(pred, (image.shape[1], image.shape[0]), interpolation=cv2.INTER_NEAREST)
-        metrics.update(pred, target)
-        if progress:
-            progress(k + 1, len(data))
-    res = metrics.binary(1)
-    n = len(data)
-    return {
-        "iou": round(res["iou"], 3), "precision": round(res["precision"], 3), "recall": round(res["recall"], 3),
-        "images": n, "input_size": f"{predictor.input_size[0]}x{predictor.input_size[1]}",
-        "tp_pixels": res["tp"], "fp_pixels": res["fp"], "fn_pixels": res["fn"],
-        "folder": str(folder), "ids": f"{min(data.ids())}-{max(data.ids())}" if n else "",
-        "model": predictor.description,
-        "mean_inference_ms": round(1000.0 * infer / max(1, n), 2),
-        "seconds": round(time.perf_counter() - t0, 2),
-    }
+    counts, infer = _image_counts(predictor, data, progress)
+    return _result(predictor, data, folder, counts, infer, t0)
+
+
+def paired_iou_difference(counts_a: np.ndarray, counts_b: np.ndarray, boot: int = 4000,
+                          seed: int = 0) -> dict[str, float]:
+    """Text IoU of b minus a (points) over the same images, with a 95 % paired bootstrap interval.
+
+    Images are resampled with replacement and both summed IoUs recomputed on each resample, so the
+    interval is that of the dataset-level metric. ``p_not_better`` is the share of resamples
+    where b does not beat a: below 0.025 exactly when the whole interval is above 0. On ten
+    validation images a few points of IoU are within this interval; it says whether a new
+    checkpoint's gain is more than the luck of which images are in the set."""
+    a = np.asarray(counts_a, np.float64)
+    b = np.asarray(counts_b, np.float64)
+    if a.shape != b.shape or a.ndim != 2 or a.shape[1] != 3:
+        raise ValueError(f"paired_iou_difference: need two (N, 3) count arrays of one shape, got {a.shape} and {b.shape}")
+    delta = _summed(b)["iou"] - _summed(a)["iou"]
+    if len(a) == 0:
+        return {"delta": 0.0, "lo": 0.0, "hi": 0.0, "p_not_better": 1.0}
+    idx = np.random.default_rng(seed).integers(0, len(a), (boot, len(a)))
+    def iou(c):  # c: (boot, N, 3)
+        s = c.sum(1)
+        den = s.sum(1)
+        return np.where(den > 0, 100.0 * s[:, 0] / np.maximum(den, 1), 0.0)
+    d = iou(b[idx]) - iou(a[idx])
+    lo, hi = np.percentile(d, [2.5, 97.5])
+    return {"delta": float(delta), "lo": float(lo), "hi": float(hi), "p_not_better": float(np.mean(d <= 0))}
+
+
+def compare_folder(model_a, model_b, folder: str | Path, input_size: tuple[int, int] | None = None, *,
+                   ids: set[int] | None = None, threads: int | None = None, device: str = "cpu",
+                   boot: int = 4000, seed: int = 0,
+                   progress: Callable[[int, int], None] | None = None) -> dict[str, Any]:
+    """Both models' metrics on the same images (as ``evaluate_folder``) and b − a text IoU with
+    its paired bootstrap interval (``paired_iou_difference``), under ``delta``."""
+    data = IcdarFolder(folder, ids)
+    out: dict[str, Any] = {}
+    counts = []
+    for key, model in (("a", model_a), ("b", model_b)):
+        predictor = load_predictor(model, input_size, threads, device)
+        t0 = time.perf_counter()
+        c, infer = _image_counts(predictor, data, progress)
+        out[key] = _result(predictor, data, folder, c, infer, t0)
+        counts.append(c)
+    d = paired_iou_difference(counts[0], counts[1], boot, seed)
+    out["delta"] = {"iou": round(d["delta"], 3), "iou_95": [round(d["lo"], 3), round(d["hi"], 3)],
+                    "p_not_better": round(d["p_not_better"], 4), "bootstrap": boot}
+    return out

@@ -14,7 +14,7 @@ from torch import nn
 from mininet.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from mininet.cli_eval import main as eval_main
 from mininet.data.icdar2015 import IGNORE_INDEX, parse_id_ranges, rasterize_words, read_icdar_gt
-from mininet.evaluation import SegmentationMetrics, evaluate_folder
+from mininet.evaluation import SegmentationMetrics, evaluate_folder, paired_iou_difference
 from mininet.models import MiniNet
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data"
@@ -184,6 +184,47 @@ def test_cli_prints_json_and_fails_cleanly(tmp_path, capsys):
     assert "multiples of 64" in err and err.count("\n") == 1
     assert eval_main([str(tmp_path / "missing.pt"), str(folder)]) == 2
     assert "not found" in capsys.readouterr().err
+
+
+def test_paired_iou_difference_separates_a_real_gain_from_luck():
+    rng = np.random.default_rng(0)
+    text = rng.integers(500, 5000, 30)
+    a = np.stack([text // 2, text // 2, text - text // 2], 1)          # half found, as much false
+    better = np.stack([text - text // 10, text // 4, text // 10], 1)     # found more, marked less
+    d = paired_iou_difference(a, better)
+    assert d["delta"] > 20 and d["lo"] > 0 and d["p_not_better"] < 0.025
+    same = paired_iou_difference(a, a.copy())
+    assert same["delta"] == 0 and same["lo"] == same["hi"] == 0 and same["p_not_better"] == 1.0
+    # better on one big image, worse on the other nine: the summed IoU rises, but by one image's luck
+    lucky = a.copy()
+    lucky[0] = (100_000, 0, 0)
+    lucky[1:10] = np.stack([text[1:10] // 3, text[1:10], text[1:10] - text[1:10] // 3], 1)
+    d = paired_iou_difference(a[:10], lucky[:10])
+    assert d["delta"] > 0 and d["lo"] < 0 < d["hi"] and d["p_not_better"] > 0.025
+    with pytest.raises(ValueError, match="one shape"):
+        paired_iou_difference(a, a[:5])
+
+
+def test_cli_compare_prints_both_models_and_the_interval(tmp_path, capsys):
+    torch.manual_seed(0)
+    ck_a = _save(tmp_path / "a.pt", MiniNet(2))
+    torch.manual_seed(1)
+    ck_b = _save(tmp_path / "b.pt", MiniNet(2))
+    folder = make_icdar_folder(tmp_path / "d", n=4)
+    assert eval_main([str(ck_a), str(folder), "--compare", str(ck_b), "--bootstrap", "500"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["a"]["images"] == out["b"]["images"] == 4
+    assert out["a"]["model"]["path"] == str(ck_a) and out["b"]["model"]["path"] == str(ck_b)
+    assert out["delta"]["iou"] == pytest.approx(out["b"]["iou"] - out["a"]["iou"], abs=2e-3)
+    lo, hi = out["delta"]["iou_95"]
+    assert lo <= hi and out["delta"]["bootstrap"] == 500
+    assert eval_main([str(ck_a), str(folder), "--compare", str(ck_a)]) == 0
+    same = json.loads(capsys.readouterr().out)["delta"]
+    assert same["iou"] == 0 and same["iou_95"] == [0, 0] and same["p_not_better"] == 1.0
+    assert eval_main([str(ck_a), str(folder), "--compare", str(tmp_path / "missing.pt")]) == 2
+    assert "not found" in capsys.readouterr().err
+    assert eval_main([str(ck_a), str(folder), "--compare", str(ck_b), "--bootstrap", "5"]) == 2
+    assert "--bootstrap" in capsys.readouterr().err
 
 
 def test_id_ranges():
