@@ -22,9 +22,17 @@ from edge.contract import (
 from mininet.data.icdar2015 import IGNORE_INDEX, IcdarFolder
 
 __all__ = [
-    "SegmentationMetrics", "Predictor", "TorchPredictor", "OnnxPredictor", "load_predictor",
+    "SegmentationMetrics", "binary_scores", "Predictor", "TorchPredictor", "OnnxPredictor", "load_predictor",
     "evaluate_folder", "compare_folder", "paired_iou_difference", "parse_size",
 ]
+
+
+def binary_scores(tp: int, fp: int, fn: int) -> dict[str, float]:
+    """Text IoU, precision and recall in percent (0 where undefined) from pixel counts."""
+    def pct(num, den):
+        return 100.0 * num / den if den > 0 else 0.0
+    return {"iou": pct(tp, tp + fp + fn), "precision": pct(tp, tp + fp), "recall": pct(tp, tp + fn),
+            "tp": int(tp), "fp": int(fp), "fn": int(fn)}
 
 
 class SegmentationMetrics:
@@ -64,13 +72,8 @@ class SegmentationMetrics:
     def binary(self, positive: int = 1) -> dict[str, float]:
         """Text IoU, precision and recall (percent) of class ``positive`` against the rest."""
         c = self.confusion
-        tp = float(c[positive, positive])
-        fp = float(c[:, positive].sum() - tp)
-        fn = float(c[positive, :].sum() - tp)
-        def pct(num, den):
-            return 100.0 * num / den if den > 0 else 0.0
-        return {"iou": pct(tp, tp + fp + fn), "precision": pct(tp, tp + fp), "recall": pct(tp, tp + fn),
-                "tp": int(tp), "fp": int(fp), "fn": int(fn)}
+        tp = int(c[positive, positive])
+        return binary_scores(tp, int(c[:, positive].sum()) - tp, int(c[positive, :].sum()) - tp)
 
     def summary(self, class_names: list[str] | None = None) -> dict[str, Any]:
         """Binary: iou/precision/recall of class 1 (plus miou). Multi-class: miou and per-class IoU."""
@@ -231,11 +234,7 @@ def _image_counts(predictor: Predictor, data: IcdarFolder,
 
 
 def _summed(counts: np.ndarray) -> dict[str, float]:
-    tp, fp, fn = (float(v) for v in counts.sum(0)) if len(counts) else (0.0, 0.0, 0.0)
-    def pct(num, den):
-        return 100.0 * num / den if den > 0 else 0.0
-    return {"iou": pct(tp, tp + fp + fn), "precision": pct(tp, tp + fp), "recall": pct(tp, tp + fn),
-            "tp": int(tp), "fp": int(fp), "fn": int(fn)}
+    return binary_scores(*(int(v) for v in np.asarray(counts).reshape(-1, 3).sum(0)))
 
 
 def _result(predictor: Predictor, data: IcdarFolder, folder, counts: np.ndarray, infer: float,
