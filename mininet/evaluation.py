@@ -211,23 +211,25 @@ def load_predictor(model, input_size: tuple[int, int] | None = None, threads: in
     raise TypeError(f"evaluate: expected a checkpoint/ONNX path or an nn.Module, got {type(model).__name__}")
 
 
-def _image_counts(predictor: Predictor, data: IcdarFolder,
-                  progress: Callable[[int, int], None] | None = None) -> tuple[np.ndarray, float]:
-    """Per-image text (tp, fp, fn) pixel counts, shape (N, 3), and the seconds spent in inference."""
-    text_class = predictor.class_names.index("text") if "text" in predictor.class_names else 1
-    counts = np.zeros((len(data), 3), np.int64)
-    infer = 0.0
+def _image_counts(predictors: list[Predictor], data: IcdarFolder,
+                  progress: Callable[[int, int], None] | None = None) -> tuple[np.ndarray, list[float]]:
+    """Per-model, per-image text (tp, fp, fn) pixel counts, shape (models, N, 3), and each model's
+    seconds spent in inference. Each image and its ground truth is read once for all models."""
+    counts = np.zeros((len(predictors), len(data), 3), np.int64)
+    infer = [0.0] * len(predictors)
     for k in range(len(data)):
         image, target = data[k]
-        t = time.perf_counter()
-        labels = predictor.predict(image)
-        infer += time.perf_counter() - t
-        pred = (labels == text_class).astype(np.uint8)
-        pred = cv2.resize(pred, (image.shape[1], image.shape[0]), interpolation=cv2.INTER_NEAREST)
-        m = SegmentationMetrics(2)
-        m.update(pred, target)
-        b = m.binary(1)
-        counts[k] = (b["tp"], b["fp"], b["fn"])
+        for j, predictor in enumerate(predictors):
+            text_class = predictor.class_names.index("text") if "text" in predictor.class_names else 1
+            t = time.perf_counter()
+            labels = predictor.predict(image)
+            infer[j] += time.perf_counter() - t
+            pred = (labels == text_class).astype(np.uint8)
+            pred = cv2.resize(pred, (image.shape[1], image.shape[0]), interpolation=cv2.INTER_NEAREST)
+            m = SegmentationMetrics(2)
+            m.update(pred, target)
+            b = m.binary(1)
+            counts[j, k] = (b["tp"], b["fp"], b["fn"])
         if progress:
             progress(k + 1, len(data))
     return counts, infer
@@ -265,8 +267,8 @@ def evaluate_folder(model, folder: str | Path, input_size: tuple[int, int] | Non
     predictor = load_predictor(model, input_size, threads, device)
     data = IcdarFolder(folder, ids)
     t0 = time.perf_counter()
-    counts, infer = _image_counts(predictor, data, progress)
-    return _result(predictor, data, folder, counts, infer, t0)
+    counts, infer = _image_counts([predictor], data, progress)
+    return _result(predictor, data, folder, counts[0], infer[0], t0)
 
 
 def paired_iou_difference(counts_a: np.ndarray, counts_b: np.ndarray, boot: int = 4000,
@@ -301,15 +303,12 @@ def compare_folder(model_a, model_b, folder: str | Path, input_size: tuple[int, 
                    progress: Callable[[int, int], None] | None = None) -> dict[str, Any]:
     """Both models' metrics on the same images (as ``evaluate_folder``) and b − a text IoU with
     its paired bootstrap interval (``paired_iou_difference``), under ``delta``."""
+    predictors = [load_predictor(m, input_size, threads, device) for m in (model_a, model_b)]
     data = IcdarFolder(folder, ids)
-    out: dict[str, Any] = {}
-    counts = []
-    for key, model in (("a", model_a), ("b", model_b)):
-        predictor = load_predictor(model, input_size, threads, device)
-        t0 = time.perf_counter()
-        c, infer = _image_counts(predictor, data, progress)
-        out[key] = _result(predictor, data, folder, c, infer, t0)
-        counts.append(c)
+    t0 = time.perf_counter()
+    counts, infer = _image_counts(predictors, data, progress)
+    out: dict[str, Any] = {key: _result(p, data, folder, c, t, t0)
+                           for key, p, c, t in zip(("a", "b"), predictors, counts, infer)}
     d = paired_iou_difference(counts[0], counts[1], boot, seed)
     out["delta"] = {"iou": round(d["delta"], 3), "iou_95": [round(d["lo"], 3), round(d["hi"], 3)],
                     "p_not_better": round(d["p_not_better"], 4), "bootstrap": boot}
