@@ -17,43 +17,22 @@ each part. MiniNet's small depthwise/pointwise ops parallelise poorly inside ORT
 
 from __future__ import annotations
 
-import json
 import os
 import threading
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from edge.contract import (
-    META_ARCHITECTURE,
-    META_CLASS_NAMES,
-    META_INPUT_HEIGHT,
-    META_INPUT_WIDTH,
-    META_PRECISION,
-    SIZE_MULTIPLE,
-    InputContract,
-    preprocess,
-)
+from edge.contract import META_CLASS_NAMES, META_INPUT_HEIGHT, META_INPUT_WIDTH, SIZE_MULTIPLE, preprocess
+from edge.model_info import ModelInfo, ModelInfoError, read_model_info
+from edge.onnx_session import first_line, make_session
 
-__all__ = ["Segmenter", "SegmenterError", "ModelInfo"]
+__all__ = ["Segmenter", "SegmenterError"]
 
 
 class SegmenterError(RuntimeError):
     """A model that cannot be used: missing, corrupt, or not described well enough to feed."""
-
-
-@dataclass(frozen=True)
-class ModelInfo:
-    path: str
-    architecture: str
-    class_names: tuple[str, ...]
-    input_size: tuple[int, int]  # (width, height), OpenCV's convention
-    precision: str
-    contract: InputContract
-    batch_dim: int | None  # fixed batch size of the graph, None when dynamic
-    metadata: dict[str, str]
 
 
 class Segmenter:
@@ -73,28 +52,18 @@ class Segmenter:
         providers: tuple[str, ...] = ("CPUExecutionProvider",),
         batch_parallel: bool = True,
     ):
-        import onnxruntime as ort
-
         path = Path(model_path)
         if not path.is_file():
             raise SegmenterError(f"model not found: {path}")
-        opts = ort.SessionOptions()
         workers = max(1, int(intra_op_threads))
         self._batch_workers = workers if batch_parallel else 1
-        opts.intra_op_num_threads = 1 if self._batch_workers > 1 else workers
-        opts.inter_op_num_threads = int(inter_op_threads)
-        opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-        opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-        spin = "1" if spinning else "0"
-        opts.add_session_config_entry("session.intra_op.allow_spinning", spin)
-        opts.add_session_config_entry("session.inter_op.allow_spinning", spin)
-        opts.log_severity_level = 3  # ORT's warnings about unused initialisers are noise on the drone
+        intra = 1 if self._batch_workers > 1 else workers
         try:
-            self.session = ort.InferenceSession(str(path), sess_options=opts, providers=list(providers))
+            self.session = make_session(path, intra, inter_op_threads=int(inter_op_threads), spinning=spinning,
+                                        providers=providers)
         except Exception as exc:  # ORT raises its own exception types for corrupt/invalid graphs
-            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-            raise SegmenterError(f"cannot load model {path}: {first}") from exc
-        self.threads = {"intra_op": opts.intra_op_num_threads, "inter_op": int(inter_op_threads), "spinning": spinning,
+            raise SegmenterError(f"cannot load model {path}: {first_line(exc)}") from exc
+        self.threads = {"intra_op": intra, "inter_op": int(inter_op_threads), "spinning": spinning,
                         "batch_workers": self._batch_workers}
         self._pool: ThreadPoolExecutor | None = None
         self._pool_lock = threading.Lock()
@@ -110,56 +79,26 @@ class Segmenter:
         self._input_name = self.session.get_inputs()[0].name
 
     def _read_info(self, path: Path) -> ModelInfo:
-        meta = dict(self.session.get_modelmeta().custom_metadata_map)
+        """The model's own description (edge.model_info), held to what this runtime can feed."""
         inputs = self.session.get_inputs()
-        outputs = self.session.get_outputs()
         if len(inputs) != 1 or len(inputs[0].shape) != 4:
             raise SegmenterError(f"model {path}: expected one NCHW image input, got {[i.shape for i in inputs]}")
-        shape = inputs[0].shape
-        batch_dim = shape[0] if isinstance(shape[0], int) else None
-
-        def dim(key: str, axis: int) -> int:
-            if key in meta:
-                try:
-                    return int(meta[key])
-                except ValueError:
-                    raise SegmenterError(f"model {path}: metadata {key}={meta[key]!r} is not an integer") from None
-            if isinstance(shape[axis], int):
-                return shape[axis]
-            raise SegmenterError(f"model {path}: no {key} in metadata and the graph's input size is dynamic")
-
-        width, height = dim(META_INPUT_WIDTH, 3), dim(META_INPUT_HEIGHT, 2)
+        try:
+            info = read_model_info(self.session, str(path))
+        except ModelInfoError as e:
+            raise SegmenterError(str(e)) from None
+        if info.input_size is None:
+            missing = META_INPUT_WIDTH if META_INPUT_WIDTH not in info.metadata else META_INPUT_HEIGHT
+            raise SegmenterError(f"model {path}: no {missing} in metadata and the graph's input size is dynamic")
+        width, height = info.input_size
         if width % SIZE_MULTIPLE or height % SIZE_MULTIPLE:
             raise SegmenterError(f"model {path}: input {width}x{height} is not a multiple of {SIZE_MULTIPLE}")
-
-        n_out = outputs[0].shape[1] if len(outputs[0].shape) == 4 else None
-        if META_CLASS_NAMES in meta:
-            try:
-                names = json.loads(meta[META_CLASS_NAMES])
-            except json.JSONDecodeError:
-                raise SegmenterError(f"model {path}: metadata {META_CLASS_NAMES} is not a JSON list") from None
-            if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
-                raise SegmenterError(f"model {path}: metadata {META_CLASS_NAMES} is not a list of names")
-            if isinstance(n_out, int) and n_out != len(names):
-                raise SegmenterError(f"model {path}: {len(names)} class names but the output has {n_out} channels")
-        elif n_out == 2:
-            names = ["background", "text"]  # the paper's binary text model, exported without names
-        else:
+        if info.class_names is None:
             raise SegmenterError(f"model {path}: no {META_CLASS_NAMES} in metadata")
-
-        contract = InputContract.from_metadata(meta)
+        contract = info.contract
         if contract.layout != "NCHW" or contract.dtype != "float32":
             raise SegmenterError(f"model {path}: input contract {contract.layout}/{contract.dtype} is not NCHW/float32")
-        return ModelInfo(
-            path=str(path),
-            architecture=meta.get(META_ARCHITECTURE, "unknown"),
-            class_names=tuple(names),
-            input_size=(width, height),
-            precision=meta.get(META_PRECISION, "unknown"),
-            contract=contract,
-            batch_dim=batch_dim,
-            metadata=meta,
-        )
+        return info
 
     @property
     def input_size(self) -> tuple[int, int]:
