@@ -7,7 +7,6 @@ Pixels labelled ``IGNORE_INDEX`` count nowhere.
 
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
 from typing import Any, Callable
@@ -15,10 +14,7 @@ from typing import Any, Callable
 import cv2
 import numpy as np
 
-from edge.contract import (
-    INPUT_CONTRACT, META_ARCHITECTURE, META_CLASS_NAMES, META_INPUT_HEIGHT, META_INPUT_WIDTH,
-    META_PRECISION, SIZE_MULTIPLE, InputContract, preprocess,
-)
+from edge.contract import INPUT_CONTRACT, META_ARCHITECTURE, META_PRECISION, SIZE_MULTIPLE, preprocess
 from mininet.data.icdar2015 import IGNORE_INDEX, IcdarFolder
 
 __all__ = [
@@ -134,40 +130,28 @@ class OnnxPredictor(Predictor):
     metadata that ``export`` writes (edge/contract.py keys), or from a static input shape."""
 
     def __init__(self, path: str | Path, input_size: tuple[int, int] | None = None, threads: int | None = None):
-        import onnxruntime as ort
+        from edge.model_info import read_model_info
+        from edge.onnx_session import first_line, make_session
+
         path = Path(path)
         if not path.is_file():
             raise ValueError(f"ONNX model not found: {path}")
-        opts = ort.SessionOptions()
-        if threads:
-            opts.intra_op_num_threads = int(threads)
-            opts.inter_op_num_threads = 1
-        opts.log_severity_level = 3
         try:
-            self.session = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+            self.session = make_session(path, threads)
         except Exception as e:
-            first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-            raise ValueError(f"cannot load ONNX model {path}: {first}") from None
-        meta = dict(self.session.get_modelmeta().custom_metadata_map or {})
-        self.contract = InputContract.from_metadata(meta)
-        inp = self.session.get_inputs()[0]
-        self.input_name = inp.name
-        shape = list(inp.shape)
-        static = (shape[3], shape[2]) if len(shape) == 4 and all(isinstance(v, int) for v in shape[2:]) else None
-        own = None
-        if META_INPUT_WIDTH in meta and META_INPUT_HEIGHT in meta:
-            own = (int(meta[META_INPUT_WIDTH]), int(meta[META_INPUT_HEIGHT]))
-        own = own or static
-        size = tuple(input_size) if input_size else own
+            raise ValueError(f"cannot load ONNX model {path}: {first_line(e)}") from None
+        info = read_model_info(self.session, str(path))  # the drone's reader and rules (ModelInfoError)
+        meta = info.metadata
+        self.contract = info.contract
+        self.input_name = self.session.get_inputs()[0].name
+        static = info.static_size
+        size = tuple(input_size) if input_size else info.input_size
         if size is None:
             raise ValueError(f"{path}: no input size in its metadata or input shape; pass --input-size WxH")
         if static and tuple(size) != static:
             raise ValueError(f"{path} has a fixed input of {static[0]}x{static[1]}; cannot run it at {size[0]}x{size[1]}")
         self.input_size = (int(size[0]), int(size[1]))
-        try:
-            self.class_names = list(json.loads(meta[META_CLASS_NAMES]))
-        except (KeyError, ValueError, TypeError):
-            self.class_names = ["background", "text"]
+        self.class_names = list(info.class_names or ("background", "text"))
         self.description = {"kind": "onnx", "path": str(path), "arch": meta.get(META_ARCHITECTURE),
                             "precision": meta.get(META_PRECISION)}
 
