@@ -15,7 +15,8 @@ def main(argv: list[str] | None = None) -> int:
         prog="edge-eval-seg",
         description="Evaluate a MiniNet checkpoint (.pt) or ONNX model (FP32 or INT8) on an ICDAR-2015-layout "
                     "folder (DIR/images/img_N.jpg, DIR/gt/gt_img_N.txt). Prints one JSON object; values in percent.")
-    ap.add_argument("model", help="checkpoint (.pt) or ONNX file")
+    ap.add_argument("model", help="checkpoint (.pt), ONNX file, or 'ppocr-det' (PP-OCRv4's text detector from the "
+                                  "[eval] extra, fed the same input size, default 512x256, scored by the same rule)")
     ap.add_argument("folder", help="ICDAR-2015-layout folder")
     ap.add_argument("--input-size", metavar="WxH", help="model input size (default: the model's own)")
     ap.add_argument("--ids", metavar="RANGES", help="image ids to use, e.g. 201-250 (default: all)")
@@ -38,7 +39,7 @@ def main(argv: list[str] | None = None) -> int:
                                     boot=args.bootstrap, progress=prog)
         else:
             result = evaluate_folder(args.model, args.folder, size, ids=ids, threads=args.threads, progress=prog)
-    except (ValueError, TypeError) as e:
+    except (ValueError, TypeError, RuntimeError) as e:
         print(f"edge-eval-seg: error: {e}", file=sys.stderr)
         return 2
     print(json.dumps(result, indent=2))

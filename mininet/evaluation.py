@@ -18,7 +18,8 @@ from edge.contract import INPUT_CONTRACT, META_ARCHITECTURE, META_PRECISION, SIZ
 from mininet.data.icdar2015 import IGNORE_INDEX, IcdarFolder
 
 __all__ = [
-    "SegmentationMetrics", "binary_scores", "Predictor", "TorchPredictor", "OnnxPredictor", "load_predictor",
+    "SegmentationMetrics", "binary_scores", "Predictor", "TorchPredictor", "OnnxPredictor", "PeerPredictor",
+    "load_predictor", "PEER_MODELS",
     "evaluate_folder", "compare_folder", "paired_iou_difference", "parse_size",
 ]
 
@@ -169,11 +170,35 @@ class OnnxPredictor(Predictor):
         raise ValueError(f"unexpected ONNX output shape {out.shape}")
 
 
+class PeerPredictor(Predictor):
+    """The off-the-shelf text detector (PP-OCRv4 det, ``edge.evaluation.ppocr``) fed the same input
+    size as MiniNet; its boxes, filled at image size, are the label map."""
+
+    def __init__(self, input_size: tuple[int, int] = (512, 256), threads: int | None = None):
+        from edge.evaluation.ppocr import PPOCRDetector
+
+        self.detector = PPOCRDetector(tuple(input_size), threads=int(threads or 2))
+        self.input_size = tuple(input_size)
+        self.class_names = ["background", "text"]
+        self.description = {"kind": "peer", "name": self.detector.name, "path": str(self.detector.path),
+                            "settings": self.detector.settings}
+
+    def predict(self, image: np.ndarray) -> np.ndarray:
+        return self.detector.predict(image)
+
+
+# Names that load a peer instead of a file.
+PEER_MODELS = ("ppocr-det",)
+
+
 def load_predictor(model, input_size: tuple[int, int] | None = None, threads: int | None = None,
                    device: str = "cpu") -> Predictor:
-    """``model``: a checkpoint path (.pt/.pth), an ONNX path (.onnx), or an ``nn.Module``."""
+    """``model``: a checkpoint path (.pt/.pth), an ONNX path (.onnx), an ``nn.Module``, or the name
+    of a peer (``ppocr-det``: PP-OCRv4's detector, at ``input_size``, default 512x256)."""
     if isinstance(model, Predictor):
         return model
+    if isinstance(model, str) and model in PEER_MODELS and not Path(model).exists():
+        return PeerPredictor(tuple(input_size) if input_size else (512, 256), threads)
     if isinstance(model, (str, Path)):
         path = Path(model)
         if path.suffix.lower() == ".onnx":

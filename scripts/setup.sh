@@ -34,7 +34,7 @@ if ! "$VPY" -c "import torch" 2>/dev/null; then
 fi
 stamp=.venv/.mininet-edge-installed
 if [[ ! -f $stamp || pyproject.toml -nt $stamp ]]; then
-    echo "setup: installing mininet-edge[train,dev]"
-    "$VPY" -m pip install -q -e ".[train,dev]"
+    echo "setup: installing mininet-edge[train,dev,eval]"
+    "$VPY" -m pip install -q -e ".[train,dev,eval]"
     touch "$stamp"
 fi

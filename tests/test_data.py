@@ -234,8 +234,9 @@ def test_mixture_is_deterministic_and_respects_weights(tmp_path, generator):
 def test_generator_on_shared_data():
     g = SynthTextGenerator.from_paths(
         [{"kind": "images", "path": str(SHARED / "drone_aerial_brighton_beach" / "images_2000px")}],
-        words_dir=SHARED / "icdar2015_words_train", crop_limit=200,
+        words_dir=SHARED / "icdar2015_words_train", words_limit=300,
         config=SynthTextConfig(size=(512, 256)))
-    assert len(g.vocabulary) > 1000 and len(g.word_crops) > 100
+    # words_limit keeps only the first 300 crops and transcriptions (validation images' words out)
+    assert 250 < len(g.vocabulary) <= 300 and 100 < len(g.word_crops) <= 300
     masks = [g[i][1] for i in range(5)]
     assert sum(int((m == 1).sum()) for m in masks) > 0

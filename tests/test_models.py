@@ -8,7 +8,7 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from mininet.macs import count_macs  # noqa: E402
-from mininet.models import ENet, ERFNet, MiniNet, get_model, list_models  # noqa: E402
+from mininet.models import ENet, ERFNet, MiniNet, MiniNetReLU, get_model, list_models  # noqa: E402
 from mininet.models.layers import SameConvTranspose2d, SeparableConv2d  # noqa: E402
 from mininet.models.mininet import MiniNetModule  # noqa: E402
 
@@ -153,7 +153,7 @@ def test_baselines_reject_sizes_not_divisible_by_8(cls):
 
 
 def test_registry():
-    assert list_models() == ["enet", "erfnet", "mininet"]
+    assert list_models() == ["enet", "erfnet", "mininet", "mininet-relu"]
     assert isinstance(get_model("MiniNet", 2), MiniNet)
     with pytest.raises(ValueError, match="unknown architecture 'segformer'"):
         get_model("segformer", 2)
@@ -173,3 +173,21 @@ def test_mininet_trains_one_step():
         opt.step()
         losses.append(loss.item())
     assert all(np.isfinite(losses)) and losses[-1] < losses[0]
+
+
+def test_relu_variant_has_mininets_layers_and_other_activations():
+    v1, relu = MiniNet(2), get_model("mininet-relu", 2)
+    assert isinstance(relu, MiniNetReLU)
+    assert n_params(relu) == n_params(v1) == 3_057_929 + 253 * 2
+    assert count_macs(relu, (1, 3, 256, 512)).total == count_macs(v1, (1, 3, 256, 512)).total
+    assert not any(isinstance(m, torch.nn.AlphaDropout) for m in relu.modules())
+    assert {m.p for m in relu.modules() if isinstance(m, torch.nn.Dropout)} == {0.25}
+    relu.load_state_dict(v1.state_dict())            # a v1 checkpoint initialises the variant
+    v1.eval(), relu.eval()
+    x = torch.randn(1, 3, 64, 128)
+    with torch.no_grad():
+        assert not torch.allclose(v1(x), relu(x))     # the activation really changed
+        # ReLU feature maps are never negative: the first downsampling's output
+        assert float(relu.d1(x).min()) >= 0.0 and float(v1.d1(x).min()) < 0.0
+    with pytest.raises(ValueError, match="unknown activation"):
+        MiniNetModule(8, 8, activation="gelu")

@@ -49,7 +49,10 @@ def resize_pair(image: np.ndarray, mask: np.ndarray, size: tuple[int, int]) -> t
 
 def augment(image: np.ndarray, mask: np.ndarray, size: tuple[int, int], rng: np.random.Generator,
             cfg: AugmentConfig) -> tuple[np.ndarray, np.ndarray]:
-    """BGR uint8 image + uint8 label map -> both at ``size`` (W, H), augmented with ``rng``."""
+    """BGR uint8 image + uint8 label map -> both at ``size`` (W, H), augmented with ``rng``.
+
+    The label map may carry a second channel (H x W x 2: labels, teacher target); every geometric
+    change applies to both channels alike."""
     image, mask = resize_pair(image, mask, size)
     if not cfg.enabled:
         return image, mask
@@ -63,8 +66,10 @@ def augment(image: np.ndarray, mask: np.ndarray, size: tuple[int, int], rng: np.
         M = np.float32([[s, 0, (1 - s) * W / 2 + tx], [0, s, (1 - s) * H / 2 + ty]])
         image = cv2.warpAffine(np.ascontiguousarray(image), M, (W, H), flags=cv2.INTER_LINEAR,
                                borderMode=cv2.BORDER_REFLECT_101)
+        # a second mask channel (distillation targets) is uncovered as "nothing known" too
+        border = (IGNORE_INDEX,) * (mask.shape[2] if mask.ndim == 3 else 1)
         mask = cv2.warpAffine(np.ascontiguousarray(mask), M, (W, H), flags=cv2.INTER_NEAREST,
-                              borderMode=cv2.BORDER_CONSTANT, borderValue=IGNORE_INDEX)
+                              borderMode=cv2.BORDER_CONSTANT, borderValue=border)
     if cfg.contrast_prob > 0 and rng.random() < cfg.contrast_prob:
         alpha = rng.uniform(*cfg.contrast)
         # contrast normalisation around mid-grey, as imgaug's ContrastNormalization

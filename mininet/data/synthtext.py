@@ -52,12 +52,14 @@ def find_fonts(extra_dirs: list[str] | None = None, system: bool = True) -> list
 
 
 def load_vocabulary(words_dir: str | Path | None = None, icdar_dir: str | Path | None = None,
-                    icdar_ids: set[int] | None = None) -> list[str]:
-    """Words from real transcriptions: ``icdar2015_words_train/gt.txt`` and the cared-for words of
-    an ICDAR folder (only ``icdar_ids``: keep held-out images out of training)."""
+                    icdar_ids: set[int] | None = None, words_limit: int | None = None) -> list[str]:
+    """Words from real transcriptions: ``icdar2015_words_train/gt.txt`` (its first ``words_limit``
+    lines) and the cared-for words of an ICDAR folder (only ``icdar_ids``: keep held-out images out
+    of training)."""
     vocab: list[str] = []
     if words_dir and (Path(words_dir) / "gt.txt").is_file():
-        for line in (Path(words_dir) / "gt.txt").read_text(encoding="utf-8-sig").splitlines():
+        lines = (Path(words_dir) / "gt.txt").read_text(encoding="utf-8-sig").splitlines()
+        for line in lines[:words_limit]:
             _, _, text = line.partition(",")
             text = text.strip()
             if len(text) >= 2 and text[0] == '"' and text[-1] == '"':
@@ -181,10 +183,13 @@ class SynthTextGenerator:
     @classmethod
     def from_paths(cls, backgrounds: list[dict], words_dir: str | Path | None = None,
                    icdar_dir: str | Path | None = None, icdar_ids: set[int] | None = None,
-                   config: SynthTextConfig | None = None, seed: int = 0, crop_limit: int = 5000):
+                   config: SynthTextConfig | None = None, seed: int = 0, words_limit: int | None = None):
+        """``words_limit``: use only the first N word crops and transcriptions of ``words_dir``.
+        ICDAR 2015's word set lists the cared-for words of training images 1, 2, ... in order, so
+        3960 keeps exactly those of images 1-900 (images 901-1000 are the validation set)."""
         words_dir = Path(words_dir) if words_dir else None
-        vocab = load_vocabulary(words_dir, icdar_dir, icdar_ids)
-        crops = _load_word_crops(words_dir, crop_limit) if words_dir and words_dir.is_dir() else []
+        vocab = load_vocabulary(words_dir, icdar_dir, icdar_ids, words_limit)
+        crops = _load_word_crops(words_dir, words_limit or 5000) if words_dir and words_dir.is_dir() else []
         config = config or SynthTextConfig()
         # sources a bit larger than the output are enough; bigger ones only slow every crop down
         max_side = max(256, int(2.5 * max(config.size)))

@@ -4,6 +4,11 @@ Faithful to Shathe/MiniNet-v1 ``Mininet.py``: separable convolutions without bat
 alpha dropout, 386 channels at 1/64 (the paper's "386" is what the code uses), dilation on the
 last 1x3 convolution of a module only and horizontally only, TF-'SAME' alignment and
 full-resolution logits. See ``shared/research/mininet-architecture.md`` section 1.
+
+:class:`MiniNetReLU` (``"mininet-relu"``) is the one variant: the same layers and weights, with
+ReLU for SELU and plain dropout for alpha dropout. ONNX Runtime fuses a ReLU into the Conv before
+it (FP32) and drops it into QLinearConv's output range (INT8), while SELU is a separate pass with
+no INT8 kernel; the layer shapes match, so a MiniNet checkpoint can initialise it.
 """
 
 from __future__ import annotations
@@ -15,31 +20,43 @@ from torch import nn
 from edge.contract import SIZE_MULTIPLE
 from mininet.models.layers import SameConvTranspose2d, SeparableConv2d
 
-__all__ = ["MiniNet", "MiniNetModule", "Downsample", "Upsample"]
+__all__ = ["MiniNet", "MiniNetReLU", "MiniNetModule", "Downsample", "Upsample", "ACTIVATIONS"]
+
+# activation name -> (function, the dropout that keeps its statistics)
+ACTIVATIONS = {"selu": (F.selu, nn.AlphaDropout), "relu": (F.relu, nn.Dropout)}
+
+
+def _activation(name: str):
+    try:
+        return ACTIVATIONS[name]
+    except KeyError:
+        raise ValueError(f"unknown activation {name!r}; use one of {', '.join(ACTIVATIONS)}") from None
 
 
 class Downsample(nn.Module):
     """Separable 3x3 stride-2 convolution + SELU (no max-pool concat, no BN: that is v2)."""
 
-    def __init__(self, in_ch: int, out_ch: int):
+    def __init__(self, in_ch: int, out_ch: int, activation: str = "selu"):
         super().__init__()
         self.conv = SeparableConv2d(in_ch, out_ch, (3, 3), stride=2)
+        self.act = _activation(activation)[0]
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return F.selu(self.conv(x))
+        return self.act(self.conv(x))
 
 
 class Upsample(nn.Module):
     """Transposed 3x3 stride-2 convolution, SELU except on the output logits."""
 
-    def __init__(self, in_ch: int, out_ch: int, last: bool = False):
+    def __init__(self, in_ch: int, out_ch: int, last: bool = False, activation: str = "selu"):
         super().__init__()
         self.deconv = SameConvTranspose2d(in_ch, out_ch)
         self.last = last
+        self.act = _activation(activation)[0]
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         x = self.deconv(x)
-        return x if self.last else F.selu(x)
+        return x if self.last else self.act(x)
 
 
 class MiniNetModule(nn.Module):
@@ -51,7 +68,8 @@ class MiniNetModule(nn.Module):
     the first ``channels`` input channels.
     """
 
-    def __init__(self, in_ch: int, channels: int, dilation: int = 1, dropout: float = 0.25):
+    def __init__(self, in_ch: int, channels: int, dilation: int = 1, dropout: float = 0.25,
+                 activation: str = "selu"):
         super().__init__()
         if in_ch < channels:
             raise ValueError("MiniNetModule: the sliced residual needs in_ch >= channels")
@@ -61,46 +79,52 @@ class MiniNetModule(nn.Module):
         # The official code passes dilation_rate=(1, d) to the 3x1 conv too, a no-op in TF.
         self.conv3 = SeparableConv2d(channels, channels, (3, 1))
         self.conv4 = SeparableConv2d(channels, channels, (1, 3), dilation=(1, dilation))
-        self.dropout = nn.AlphaDropout(dropout)
+        act, drop = _activation(activation)
+        self.act = act
+        self.dropout = drop(dropout)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        y = F.selu(self.conv1(x))
+        act = self.act
+        y = act(self.conv1(x))
         x2 = self.conv2(y)
-        y = F.selu(self.conv3(F.selu(x2)))
+        y = act(self.conv3(act(x2)))
         y = self.conv4(y) + x2
         y = self.dropout(y)
-        return F.selu(y + x[:, : self.channels])
+        return act(y + x[:, : self.channels])
 
 
 class MiniNet(nn.Module):
     """MiniNet v1. ``forward`` takes NCHW input prepared by ``edge.contract.preprocess``
     (BGR, x/255 - 0.5) with H and W divisible by 64, and returns logits at input resolution."""
 
+    activation = "selu"
+
     def __init__(self, num_classes: int, dropout: float = 0.25):
         super().__init__()
         if num_classes < 1:
             raise ValueError("MiniNet: num_classes must be >= 1")
         self.num_classes = num_classes
-        self.d1 = Downsample(3, 12)
-        self.d2 = Downsample(12, 24)
-        self.d3 = Downsample(24, 48)
-        self.d4 = Downsample(48, 96)
+        a = self.activation
+        self.d1 = Downsample(3, 12, a)
+        self.d2 = Downsample(12, 24, a)
+        self.d3 = Downsample(24, 48, a)
+        self.d4 = Downsample(48, 96, a)
         # Branch 1: 1/16 resolution, growing horizontal dilation.
-        self.branch1 = nn.Sequential(*[MiniNetModule(96, 96, d, dropout) for d in (1, 2, 4, 8)])
+        self.branch1 = nn.Sequential(*[MiniNetModule(96, 96, d, dropout, a) for d in (1, 2, 4, 8)])
         # Branch 2: down to 1/64 and back to 1/16.
-        self.d5 = Downsample(96, 192)
-        self.m_d5 = MiniNetModule(192, 192, 1, dropout)
-        self.d6 = Downsample(192, 386)
-        self.m_d6 = nn.Sequential(MiniNetModule(386, 386, 1, dropout), MiniNetModule(386, 386, 1, dropout))
-        self.up1 = Upsample(386, 192)
-        self.m_up1 = MiniNetModule(192, 192, 1, dropout)
-        self.up2 = Upsample(192 + 192, 96)
+        self.d5 = Downsample(96, 192, a)
+        self.m_d5 = MiniNetModule(192, 192, 1, dropout, a)
+        self.d6 = Downsample(192, 386, a)
+        self.m_d6 = nn.Sequential(MiniNetModule(386, 386, 1, dropout, a), MiniNetModule(386, 386, 1, dropout, a))
+        self.up1 = Upsample(386, 192, activation=a)
+        self.m_up1 = MiniNetModule(192, 192, 1, dropout, a)
+        self.up2 = Upsample(192 + 192, 96, activation=a)
         # Decoder: join at 1/16 and upsample straight away to 1/8.
-        self.up_join = Upsample(96 + 96 + 96, 96)
-        self.m_dec = MiniNetModule(96, 48, 1, dropout)
-        self.up3 = Upsample(48 + 48, 32)
-        self.up4 = Upsample(32 + 24, 16)
-        self.out = Upsample(16 + 12, num_classes, last=True)
+        self.up_join = Upsample(96 + 96 + 96, 96, activation=a)
+        self.m_dec = MiniNetModule(96, 48, 1, dropout, a)
+        self.up3 = Upsample(48 + 48, 32, activation=a)
+        self.up4 = Upsample(32 + 24, 16, activation=a)
+        self.out = Upsample(16 + 12, num_classes, last=True, activation=a)
 
     @staticmethod
     def check_input_size(height: int, width: int) -> None:
@@ -128,3 +152,10 @@ class MiniNet(nn.Module):
         u3 = self.up3(torch.cat([m, d3], 1))
         u4 = self.up4(torch.cat([u3, d2], 1))
         return self.out(torch.cat([u4, d1], 1))
+
+
+class MiniNetReLU(MiniNet):
+    """MiniNet v1 with ReLU for SELU and dropout for alpha dropout (``"mininet-relu"``): same
+    layers, parameters and MACs, cheaper activations on ONNX Runtime's CPU kernels."""
+
+    activation = "relu"

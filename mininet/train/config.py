@@ -20,10 +20,12 @@ DEFAULTS: dict[str, Any] = {
     "model": {"arch": "mininet", "num_classes": 2, "class_names": ["background", "text"],
               "input_size": [512, 256], "dropout": None},   # None: the architecture's own rate
     "data": {"seed": 0, "train": [], "val": None, "val_limit": 0},
+    # PP-OCRv4 det as a distillation teacher (mininet.data.teacher): off while cache is empty
+    "teacher": {"cache": "", "limit_side_len": 736, "box_thresh": 0.5, "unclip_ratio": 1.6, "threads": 2},
     "augment": {},
     "train": {
         "iterations": 20000, "batch_size": 8, "lr": 1e-3, "lr_min": 1e-6, "poly_power": 0.9,
-        "class_weight_power": 0.5, "iou_loss_weight": 0.0, "ema_decay": 0.0, "class_weight_samples": 64, "seed": 0, "val_every": 500,
+        "class_weight_power": 0.5, "iou_loss_weight": 0.0, "distill_weight": 0.0, "ema_decay": 0.0, "class_weight_samples": 64, "seed": 0, "val_every": 500,
         "checkpoint_every": 250, "crop_size": [], "init_from": "", "log_every": 10, "num_workers": 1, "threads": 0, "device": "auto",
     },
 }

@@ -29,7 +29,7 @@ from mininet.data.datasets import MixtureDataset, build_source, median_frequency
 from mininet.data.icdar2015 import IGNORE_INDEX
 from mininet.evaluation import SegmentationMetrics
 from mininet.models import MODELS, get_model
-from mininet.train.losses import segmentation_loss
+from mininet.train.losses import distillation_loss, segmentation_loss
 
 __all__ = ["train", "poly_lr", "validate", "hardware_description"]
 
@@ -53,6 +53,30 @@ class _IndexSampler(Sampler):
         for it in range(self.start, self.stop):
             base = it * self.batch * self.world + self.rank * self.batch
             yield from range(base, base + self.batch)
+
+
+def _labels(mask: np.ndarray) -> np.ndarray:
+    """The label channel of a sample's mask (a second channel holds teacher targets)."""
+    return mask[..., 0] if mask.ndim == 3 else mask
+
+
+def _teacher(config: dict, distill_weight: float, num_classes: int):
+    """The recipe's distillation teacher (``[teacher]`` + ``train.distill_weight``), or None."""
+    from mininet.data.teacher import teacher_from_config
+
+    sources = config["data"]["train"]
+    if distill_weight < 0:
+        raise ValueError(f"train.distill_weight must be >= 0, got {distill_weight}")
+    if not distill_weight:
+        return None
+    if num_classes != 2:
+        raise ValueError("train.distill_weight: the PP-OCRv4 teacher only distils text/background models")
+    teacher = teacher_from_config(config.get("teacher") or {})
+    if teacher is None:
+        raise ValueError("train.distill_weight > 0 needs a teacher cache folder (teacher.cache)")
+    if not any(s.get("teacher") for s in sources):
+        raise ValueError("train.distill_weight > 0 but no [[data.train]] source sets teacher = true")
+    return teacher
 
 
 def hardware_description(device: torch.device) -> str:
@@ -248,11 +272,23 @@ def train(config: dict, out_dir: str | Path, resume: str | Path | None = None,
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda it: lr_at(it) / float(tcfg["lr"]))
 
     crop = tuple(int(v) for v in tcfg["crop_size"]) if tcfg.get("crop_size") else None
+    distill_weight = float(tcfg.get("distill_weight") or 0.0)
+    teacher = _teacher(config, distill_weight, num_classes)
     # synthetic images are generated straight at the crop size: same scale, a quarter of the work
-    train_sources = [build_source(s, crop or size) for s in dcfg["train"]]
-    weights = [float(s.get("weight", 1.0)) for s in dcfg["train"]]
+    source_specs = dcfg["train"]
+    if teacher is None and any(s.get("kind") == "frames" for s in source_specs):
+        # unlabelled frames carry only teacher targets: without a teacher they teach nothing, so
+        # the same recipe with train.distill_weight = 0 is its own no-teacher ablation
+        if main:
+            print("edge-train: train.distill_weight is 0: the unlabelled 'frames' sources are left out", file=sys.stderr)
+        source_specs = [s for s in source_specs if s.get("kind") != "frames"]
+        if not source_specs:
+            raise ValueError("only unlabelled 'frames' sources: set train.distill_weight > 0 and a teacher")
+    train_sources = [build_source(s if teacher else {k: v for k, v in s.items() if k != "teacher"}, crop or size,
+                                  teacher) for s in source_specs]
+    weights = [float(s.get("weight", 1.0)) for s in source_specs]
     dataset = MixtureDataset(train_sources, weights, size, AugmentConfig.from_dict(config["augment"]),
-                             seed=int(dcfg["seed"]), crop=crop)
+                             seed=int(dcfg["seed"]), crop=crop, teacher=teacher is not None)
     val_source = build_source(dcfg["val"], size) if (dcfg.get("val") and main) else None
 
     start, best, best_it, elapsed = 0, -math.inf, -1, 0.0
@@ -284,7 +320,15 @@ def train(config: dict, out_dir: str | Path, resume: str | Path | None = None,
         if tcfg.get("init_from"):
             # fine-tuning: weights from another run, fresh optimizer and schedule
             src = read_checkpoint(tcfg["init_from"], map_location=device)
-            if src["arch"] != mcfg["arch"] or int(src["num_classes"]) != num_classes:
+            # another architecture may initialise this one when its layers are the same
+            # (mininet -> mininet-relu); a mismatch is an error, never a partial load
+            fits = int(src["num_classes"]) == num_classes
+            if fits and src["arch"] != mcfg["arch"]:
+                try:
+                    model.load_state_dict(src["model"])
+                except RuntimeError:
+                    fits = False
+            if not fits:
                 raise ValueError(f"train.init_from {tcfg['init_from']}: a {src['arch']} with {src['num_classes']} "
                                  f"classes cannot initialise a {mcfg['arch']} with {num_classes}")
             model.load_state_dict(src["model"])
@@ -292,7 +336,7 @@ def train(config: dict, out_dir: str | Path, resume: str | Path | None = None,
         # class frequencies from the training distribution itself (augmented samples far past
         # the indices training uses, so counting does not touch the training stream)
         n = int(tcfg["class_weight_samples"])
-        masks = (dataset.sample(2 ** 40 + k)[1] for k in range(n))
+        masks = (_labels(dataset.sample(2 ** 40 + k)[1]) for k in range(n))
         class_weights = median_frequency_weights(masks, num_classes, float(tcfg["class_weight_power"]))
 
     stop = min(iterations, int(stop_at)) if stop_at else iterations
@@ -346,11 +390,13 @@ def train(config: dict, out_dir: str | Path, resume: str | Path | None = None,
     last_metrics: dict = {}
     net.train()
     t_last, it_last = time.perf_counter(), start
-    for it, (x, y) in enumerate(loader, start):
+    for it, batch_data in enumerate(loader, start):
         t0 = time.perf_counter()
-        x, y = x.to(device, non_blocking=True), y.to(device, non_blocking=True)
+        x, y = batch_data[0].to(device, non_blocking=True), batch_data[1].to(device, non_blocking=True)
         logits = net(x)
         loss = segmentation_loss(logits, y, cw, IGNORE_INDEX, iou_weight)
+        if teacher is not None:
+            loss = loss + distill_weight * distillation_loss(logits, batch_data[2].to(device, non_blocking=True), cw)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()

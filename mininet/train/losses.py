@@ -10,7 +10,7 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-__all__ = ["segmentation_loss", "soft_iou_loss"]
+__all__ = ["segmentation_loss", "soft_iou_loss", "distillation_loss"]
 
 
 def soft_iou_loss(logits: torch.Tensor, target: torch.Tensor, ignore_index: int, eps: float = 1.0) -> torch.Tensor:
@@ -41,3 +41,20 @@ def segmentation_loss(logits: torch.Tensor, target: torch.Tensor, class_weights:
     if iou_weight:
         loss = loss + iou_weight * soft_iou_loss(logits, target, ignore_index)
     return loss
+
+
+def distillation_loss(logits: torch.Tensor, teacher: torch.Tensor, class_weights: torch.Tensor,
+                      no_teacher: int = 255, scale: float = 250.0) -> torch.Tensor:
+    """Pixel-wise distillation for a binary model: class-weighted binary cross-entropy between the
+    student's text probability and the teacher's soft target (uint8, ``scale`` = 1.0), averaged over
+    the pixels that have a target (``no_teacher`` elsewhere). The weights are the ground-truth
+    loss's, so a text-heavy teacher target weighs as a labelled text pixel does."""
+    if logits.shape[1] != 2:
+        raise ValueError(f"distillation needs a text/background model (2 classes), got {logits.shape[1]}")
+    valid = teacher != no_teacher
+    if not bool(valid.any()):
+        return logits.sum() * 0.0
+    z = (logits[:, 1] - logits[:, 0])[valid]          # text logit of a 2-way softmax
+    target = teacher[valid].to(z.dtype) / scale
+    weight = class_weights[1] * target + class_weights[0] * (1.0 - target)
+    return F.binary_cross_entropy_with_logits(z, target, weight=weight)
