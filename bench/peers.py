@@ -1,0 +1,126 @@
+"""MiniNet against the text detector a user would pick instead (PP-OCRv4 det), side by side.
+
+One run measures, for MiniNet FP32, MiniNet INT8 and PP-OCRv4's mobile detector (rapidocr-
+onnxruntime 1.4.4, the [eval] extra), all fed the same input size:
+
+- text IoU / precision / recall on the validation images (ICDAR 2015 training images 901-1000) and
+  the test images (ICDAR 2015 test images 201-250), by edge-eval-seg's rule (prediction at the
+  input size, compared at image size, ``###`` ignored, pixels summed);
+- latency at 2 intra-op threads (spinning off), interleaved round-robin so a noisy machine slows
+  all three alike: p50 / min wall ms and process CPU ms per run;
+- the ratios: peer p50 / MiniNet p50 (how many times faster MiniNet is), MiniNet - peer IoU.
+
+    python bench/peers.py --fp32 build/export/model.onnx --int8 build/export/model.int8.onnx \
+        [--data ../shared/data] [--input-size 512x256] [--rounds 8] [--json out.json]
+
+The host line says what the figures hold for (CPU model, ISA tier, VNNI or not).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from edge.evaluation.ppocr import peer_model_path  # noqa: E402
+from export.timing import measure_side_by_side  # noqa: E402
+from mininet.data.icdar2015 import parse_id_ranges  # noqa: E402
+from mininet.evaluation import PeerPredictor, evaluate_folder, parse_size  # noqa: E402
+from profiles.hostinfo import host_cpu  # noqa: E402
+
+SETS = {"val": ("icdar2015_train", "901-1000"), "test": ("icdar2015", "201-250")}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--fp32", type=Path, required=True, help="MiniNet FP32 ONNX (edge-export's model.onnx)")
+    ap.add_argument("--int8", type=Path, required=True, help="MiniNet INT8 ONNX (model.int8.onnx)")
+    ap.add_argument("--data", type=Path, default=REPO.parent / "shared" / "data",
+                    help="folder holding icdar2015_train/ and icdar2015/ (default ../shared/data)")
+    ap.add_argument("--input-size", default="512x256", help="one input size for all three (default 512x256)")
+    ap.add_argument("--sets", default="val,test", help="which of val,test to score (default both)")
+    ap.add_argument("--rounds", type=int, default=8, help="interleaved latency rounds (default 8)")
+    ap.add_argument("--per-round", type=int, default=5, help="runs per model per round (default 5)")
+    ap.add_argument("--threads", type=int, default=2, help="intra-op threads (default 2)")
+    ap.add_argument("--json", type=Path, help="also write the results here")
+    args = ap.parse_args(argv)
+    for p in (args.fp32, args.int8):
+        if not p.is_file():
+            print(f"peers: error: model not found: {p}", file=sys.stderr)
+            return 2
+    try:
+        size = parse_size(args.input_size)
+        sets = [s.strip() for s in args.sets.split(",") if s.strip()]
+        unknown = set(sets) - set(SETS)
+        if unknown:
+            raise ValueError(f"unknown set(s) {', '.join(sorted(unknown))}; use val, test")
+        peer = PeerPredictor(size, threads=args.threads)
+    except (ValueError, RuntimeError) as e:
+        print(f"peers: error: {e}", file=sys.stderr)
+        return 2
+
+    host = host_cpu()
+    vnni = any("vnni" in f for f in host["isa_flags"])
+    out: dict = {"host": {**host, "vnni": vnni}, "input_size": list(size), "threads": args.threads,
+                 "intra_op_spinning": False}
+    print(f"host: {host['model']}, {host['isa_tier']}, VNNI {'yes' if vnni else 'no'}; "
+          f"{args.threads} threads, spinning off, input {size[0]}x{size[1]}")
+
+    models = {"mininet fp32": str(args.fp32), "mininet int8": str(args.int8), "ppocr-det fp32": peer}
+    accuracy: dict = {}
+    for name in sets:
+        folder, ids = SETS[name]
+        path = args.data / folder
+        if not path.is_dir():
+            print(f"peers: {name} set skipped: {path} not found", file=sys.stderr)
+            continue
+        accuracy[name] = {}
+        for label, model in models.items():
+            r = evaluate_folder(model, path, size, ids=parse_id_ranges(ids), threads=args.threads)
+            accuracy[name][label] = {k: r[k] for k in ("iou", "precision", "recall", "images")}
+    out["accuracy"] = accuracy
+
+    x = np.random.default_rng(0).random((1, 3, size[1], size[0]), np.float32) - 0.5
+    lat = measure_side_by_side({"mininet fp32": args.fp32, "mininet int8": args.int8,
+                                "ppocr-det fp32": peer_model_path("det")}, x, rounds=args.rounds,
+                               per_round=args.per_round, threads=args.threads, spinning=False)
+    out["latency"] = lat
+    peer_p50 = lat["ppocr-det fp32"]["p50_ms"]
+    out["ratios"] = {
+        "peer_p50_over_int8_p50": round(peer_p50 / lat["mininet int8"]["p50_ms"], 3),
+        "peer_p50_over_fp32_p50": round(peer_p50 / lat["mininet fp32"]["p50_ms"], 3),
+        "peer_cpu_over_int8_cpu": round(lat["ppocr-det fp32"]["cpu_ms_per_run"] / lat["mininet int8"]["cpu_ms_per_run"], 3),
+        "int8_p50_over_fp32_p50": round(lat["mininet int8"]["p50_ms"] / lat["mininet fp32"]["p50_ms"], 3),
+    }
+    out["load_average_1min"] = round(os.getloadavg()[0], 2)
+
+    print(f"\n{'model':16s} " + " ".join(f"{s + ' IoU (P/R)':>22s}" for s in accuracy)
+          + f" {'p50 ms':>8s} {'min ms':>8s} {'CPU ms':>8s}")
+    for label in models:
+        cells = [f"{a[label]['iou']:6.1f} ({a[label]['precision']:4.1f}/{a[label]['recall']:4.1f})"
+                 for a in accuracy.values()]
+        lv = lat[label]
+        print(f"{label:16s} " + " ".join(f"{c:>22s}" for c in cells)
+              + f" {lv['p50_ms']:8.2f} {lv['min_ms']:8.2f} {lv['cpu_ms_per_run']:8.2f}")
+    print()
+    for k, v in out["ratios"].items():
+        print(f"{k}: {v}")
+    for name, a in accuracy.items():
+        for label in ("mininet fp32", "mininet int8"):
+            print(f"{name}: {label} - peer IoU: {a[label]['iou'] - a['ppocr-det fp32']['iou']:+.2f} points")
+        print(f"{name}: int8 - fp32 IoU: {a['mininet int8']['iou'] - a['mininet fp32']['iou']:+.2f} points")
+    print(f"load average (1 min): {out['load_average_1min']} (above 2 on a 2-core host, p50 ratios are noise)")
+    if args.json:
+        args.json.write_text(json.dumps(out, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
