@@ -51,7 +51,8 @@ sys.path.insert(0, str(REPO))
 from export.onnx_export import export_onnx, random_input, save_model  # noqa: E402
 from export.pipeline import FP32_REWRITES, INT8_REWRITES  # noqa: E402
 from export.rewrites import apply_rewrites  # noqa: E402
-from export.timing import make_session, measure_side_by_side  # noqa: E402
+from edge.onnx_session import make_session  # noqa: E402
+from export.timing import measure_side_by_side  # noqa: E402
 from roofline import sgemm_gflops  # noqa: E402  (bench/roofline.py, beside this script)
 
 SIZE = (512, 256)

@@ -25,6 +25,7 @@ import numpy as np
 import onnxruntime as ort
 import torch
 
+from edge.onnx_session import make_session
 from mininet.macs import count_macs
 from mininet.models import get_model
 from roofline import sgemm_gflops  # bench/roofline.py, beside this script
@@ -40,16 +41,6 @@ def export_onnx(model: torch.nn.Module) -> bytes:
         program = torch.onnx.export(model, (torch.zeros(1, 3, HEIGHT, WIDTH),), dynamo=True,
                                     input_names=["input"], output_names=["logits"], verbose=False)
     return program.model_proto.SerializeToString()
-
-
-def ort_session(onnx_bytes: bytes, threads: int) -> ort.InferenceSession:
-    so = ort.SessionOptions()
-    so.intra_op_num_threads = threads
-    so.inter_op_num_threads = 1
-    so.add_session_config_entry("session.intra_op.allow_spinning", "0")
-    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    so.log_severity_level = 3
-    return ort.InferenceSession(onnx_bytes, so, providers=["CPUExecutionProvider"])
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -69,7 +60,7 @@ def main(argv: list[str] | None = None) -> dict:
     for arch, classes in CONFIGS:
         model = get_model(arch, classes).eval()
         macs = count_macs(model, (1, 3, HEIGHT, WIDTH)).total
-        sess = ort_session(export_onnx(model), args.threads)
+        sess = make_session(export_onnx(model), args.threads)
         entries.append({"name": f"{arch}-{classes}", "arch": arch, "classes": classes, "model": model,
                         "sess": sess, "macs": macs, "params": sum(p.numel() for p in model.parameters()),
                         "torch": [], "ort": []})

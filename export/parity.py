@@ -21,7 +21,7 @@ def torch_logits(model, inputs: list[np.ndarray]) -> list[np.ndarray]:
 
 
 def onnx_logits(session_or_path, inputs: list[np.ndarray]) -> list[np.ndarray]:
-    from export.timing import make_session
+    from edge.onnx_session import make_session
 
     s = session_or_path if hasattr(session_or_path, "run") else make_session(session_or_path)
     name = s.get_inputs()[0].name

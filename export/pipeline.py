@@ -114,7 +114,7 @@ def _real_inputs(opts: ExportOptions, input_size, count: int) -> tuple[list[np.n
 
 
 def _rewrite_checked(raw: onnx.ModelProto, names: list[str], x: np.ndarray, ref: np.ndarray) -> tuple[onnx.ModelProto, dict]:
-    from export.timing import make_session
+    from edge.onnx_session import make_session
 
     model = onnx.ModelProto()
     model.CopyFrom(raw)
@@ -165,7 +165,7 @@ def run_export(opts: ExportOptions) -> dict:
         f"batch {'dynamic' if dynamic else batch}")
     props = build_metadata(meta, input_size, "fp32")
     raw = export_onnx(model, input_size, props, dynamic_batch=dynamic, batch=batch)
-    from export.timing import make_session
+    from edge.onnx_session import make_session
     x_check = random_input(input_size, batch=batch)
     raw_ref = make_session(raw.SerializeToString()).run(None, {INPUT_NAME: x_check})[0]
 
@@ -255,7 +255,7 @@ def _int8_stage(opts, meta, model, raw, x_check, raw_ref, input_size, batch, fee
     (quantize.sensitivity: logits SQNR gained with that node alone in FP32, on calibration
     images), and check again.
     Calibration runs once (its tensor ranges are cached); the best attempt is shipped."""
-    from export.timing import make_session
+    from edge.onnx_session import make_session
     from quantize.calibration import load_calibration_images
     from quantize.coverage import int8_coverage
     from quantize.layer_error import layer_errors

@@ -1,4 +1,4 @@
-"""ORT sessions configured like the drone runs them, and side-by-side latency measurement.
+"""Side-by-side latency measurement of ONNX models (sessions from edge.onnx_session, as the drone runs them).
 
 Latency of several models is measured interleaved (round-robin blocks) so a shared, noisy CPU
 slows all of them alike and their ratios stay meaningful. Every figure carries the intra-op
@@ -8,37 +8,13 @@ spinning setting: on 2 threads it changes small-op graphs a lot.
 from __future__ import annotations
 
 import time
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-__all__ = ["make_session", "measure_side_by_side", "summarise"]
+from edge.onnx_session import make_session
 
-
-def make_session(path: str | Path | bytes, threads: int = 2, spinning: bool = False,
-                 level: str = "all", profile_prefix: str | None = None, optimized_path: str | None = None):
-    import onnxruntime as ort
-
-    so = ort.SessionOptions()
-    so.intra_op_num_threads = int(threads)
-    so.inter_op_num_threads = 1
-    so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-    so.log_severity_level = 3
-    so.graph_optimization_level = {
-        "disable": ort.GraphOptimizationLevel.ORT_DISABLE_ALL,
-        "basic": ort.GraphOptimizationLevel.ORT_ENABLE_BASIC,
-        "extended": ort.GraphOptimizationLevel.ORT_ENABLE_EXTENDED,
-        "all": ort.GraphOptimizationLevel.ORT_ENABLE_ALL,
-    }[level]
-    so.add_session_config_entry("session.intra_op.allow_spinning", "1" if spinning else "0")
-    if profile_prefix:
-        so.enable_profiling = True
-        so.profile_file_prefix = profile_prefix
-    if optimized_path:
-        so.optimized_model_filepath = str(optimized_path)
-    src = path if isinstance(path, bytes) else str(path)
-    return ort.InferenceSession(src, so, providers=["CPUExecutionProvider"])
+__all__ = ["measure_side_by_side", "summarise"]
 
 
 def summarise(times_s: list[float]) -> dict[str, float]:

@@ -18,7 +18,7 @@ import tempfile
 import time
 from pathlib import Path
 
-__all__ = ["run_job", "ort_session_options", "parse_ort_profile", "op_class", "OP_CLASSES", "JobError"]
+__all__ = ["run_job", "parse_ort_profile", "op_class", "OP_CLASSES", "JobError"]
 
 MIB = 1024 * 1024
 # Cap on runs in duration mode, so a stuck clock cannot fill memory.
@@ -42,24 +42,6 @@ def _rss_mib() -> float:
 def _peak_rss_mib() -> float:
     # ru_maxrss is KiB on Linux: the process-lifetime high-water mark.
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-
-
-def ort_session_options(threads: int, spin: bool, profile_prefix: str | None = None):
-    import onnxruntime as ort
-
-    so = ort.SessionOptions()
-    so.intra_op_num_threads = threads
-    so.inter_op_num_threads = 1
-    so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-    # Spinning keeps pool threads busy between runs: it buys latency with CPU the drone's
-    # V-SLAM needs, so it is off unless asked for.
-    so.add_session_config_entry("session.intra_op.allow_spinning", "1" if spin else "0")
-    so.add_session_config_entry("session.inter_op.allow_spinning", "1" if spin else "0")
-    so.log_severity_level = 3
-    if profile_prefix:
-        so.enable_profiling = True
-        so.profile_file_prefix = profile_prefix
-    return so
 
 
 def _timed_loop(run, warmup: int, runs: int | None, duration_s: float | None) -> tuple[list[float], float]:
@@ -206,18 +188,18 @@ def _precision_from_ops(path: str, op_profile: dict | None) -> str | None:
 
 
 def _onnx_job(job: dict) -> dict:
-    import onnxruntime as ort
-
     from edge.contract import META_PRECISION
+    from edge.onnx_session import first_line, make_session
 
     path = job["model"]
     rss0 = _rss_mib()
     t0 = time.perf_counter()
     try:
-        sess = ort.InferenceSession(path, sess_options=ort_session_options(job["threads"], job["spin"]),
-                                    providers=["CPUExecutionProvider"])
+        # Spinning keeps pool threads busy between runs: it buys latency with CPU the drone's
+        # V-SLAM needs, so it is off unless asked for.
+        sess = make_session(path, job["threads"], spinning=job["spin"])
     except Exception as e:  # ORT raises its own exception types (Fail, InvalidProtobuf, ...)
-        raise JobError(f"{path}: onnxruntime cannot load it: {str(e).splitlines()[0][:300]}") from None
+        raise JobError(f"{path}: onnxruntime cannot load it: {first_line(e)[:300]}") from None
     create_ms = (time.perf_counter() - t0) * 1000
     rss_loaded = _rss_mib()
     meta = dict(sess.get_modelmeta().custom_metadata_map)
@@ -226,7 +208,7 @@ def _onnx_job(job: dict) -> dict:
     try:
         sess.run(None, feed)
     except Exception as e:
-        raise JobError(f"{path}: first inference failed: {str(e).splitlines()[0][:300]}") from None
+        raise JobError(f"{path}: first inference failed: {first_line(e)[:300]}") from None
     first_ms = (time.perf_counter() - t0) * 1000
     lat, wall = _timed_loop(lambda: sess.run(None, feed), job["warmup"], job.get("runs"), job.get("duration_s"))
     rss_end = _rss_mib()
@@ -236,9 +218,7 @@ def _onnx_job(job: dict) -> dict:
     op_profile = None
     if job.get("profile_runs", 0) > 0:
         with tempfile.TemporaryDirectory() as tmp:
-            psess = ort.InferenceSession(
-                path, sess_options=ort_session_options(job["threads"], job["spin"], str(Path(tmp) / "ort")),
-                providers=["CPUExecutionProvider"])
+            psess = make_session(path, job["threads"], spinning=job["spin"], profile_prefix=str(Path(tmp) / "ort"))
             for _ in range(job["profile_runs"] + 1):
                 psess.run(None, feed)
             trace_file = psess.end_profiling()

@@ -72,7 +72,7 @@ def _elem_types(model: onnx.ModelProto) -> dict[str, int]:
 def int8_coverage(model_path: str | Path, threads: int = 2) -> dict:
     """Counts and names: ``int8`` (QLinear kernels and 8-bit data movement), ``fp32`` (compute
     nodes running in float, with the reason), ``conversions`` (Q/DQ nodes left at run time)."""
-    from export.timing import make_session
+    from edge.onnx_session import make_session
 
     with tempfile.TemporaryDirectory(prefix="edge-cov-") as td:
         opt = Path(td) / "optimized.onnx"

@@ -109,7 +109,7 @@ def fit_slope(site: dict, weights: np.ndarray | None = None, fit_floor: bool = F
 
 
 def _code_histograms(model: onnx.ModelProto, sites: list[dict], inputs, input_name: str) -> dict[str, np.ndarray]:
-    import onnxruntime as ort
+    from edge.onnx_session import make_session
 
     m = onnx.ModelProto()
     m.CopyFrom(model)
@@ -120,11 +120,7 @@ def _code_histograms(model: onnx.ModelProto, sites: list[dict], inputs, input_na
             have.add(s["codes"])
             m.graph.output.append(helper.make_tensor_value_info(
                 s["codes"], helper.np_dtype_to_tensor_dtype(np.dtype(s["dtype"])), None))
-    so = ort.SessionOptions()
-    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL  # the codes as the QDQ file has them
-    so.intra_op_num_threads = 2
-    so.log_severity_level = 3
-    sess = ort.InferenceSession(m.SerializeToString(), so, providers=["CPUExecutionProvider"])
+    sess = make_session(m.SerializeToString(), 2, optimization="disable")  # the codes as the QDQ file has them
     offset = {s["codes"]: -int(np.iinfo(s["dtype"]).min) for s in sites}
     size = {s["codes"]: _code_range(s["dtype"]).size for s in sites}
     hist = {n: np.zeros(size[n]) for n in names}

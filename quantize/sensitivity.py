@@ -121,7 +121,7 @@ def node_sensitivity(float_path: str | Path, int8_path: str | Path, inputs, quan
     names). Returns ``baseline_sqnr_db`` and ``ranking``: [{node, op_type, sqnr_db, gain_db}],
     largest gain first.
     """
-    from export.timing import make_session
+    from edge.onnx_session import make_session
 
     float_model = onnx.load(str(float_path))
     qdq = onnx.load(str(int8_path))

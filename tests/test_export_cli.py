@@ -19,7 +19,7 @@ from edge.contract import (
     META_MODEL_HASH, META_PRECISION, INPUT_CONTRACT,
 )
 from export.cli import main
-from export.timing import make_session
+from edge.onnx_session import make_session
 from mininet.checkpoint import save_checkpoint, state_dict_sha256
 from mininet.models import MiniNet
 

@@ -16,7 +16,7 @@ import torch
 from onnx import TensorProto, helper, numpy_helper
 
 from export.rewrites import apply_rewrites, convtranspose_to_subpixel, fold_crop_into_convtranspose
-from export.timing import make_session
+from edge.onnx_session import make_session
 from mininet.models.layers import SameConvTranspose2d
 
 REL_TOL = 1e-5

@@ -10,7 +10,7 @@ import onnx
 import pytest
 from onnx import TensorProto, helper, numpy_helper
 
-from export.timing import make_session
+from edge.onnx_session import make_session
 from quantize.selu_approx import SELU_ALPHA, SELU_GAMMA, approximate_selu, fit_slope, selu_sites
 
 

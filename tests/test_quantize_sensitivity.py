@@ -8,7 +8,7 @@ import onnx
 import pytest
 from onnx import TensorProto, helper, numpy_helper
 
-from export.timing import make_session
+from edge.onnx_session import make_session
 from quantize.presets import get_preset
 from quantize.sensitivity import _excluded_like_ort, node_sensitivity, output_sqnr_db
 from quantize.static import quantize_model
