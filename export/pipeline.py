@@ -35,9 +35,11 @@ __all__ = ["ExportOptions", "GateFailed", "run_export", "FP32_REWRITES", "INT8_R
 # DepthToSpace eat what col2im saves), so neither ships in FP32. INT8: the sub-pixel phases turn
 # the upsamplings into QLinearConvs (all but the full-resolution logits layer, where it loses),
 # interleaved by a channels-last reshape instead of DepthToSpace (ORT runs QLinearConv NHWC), and
-# the fused first conv saves ~4 %.
+# the fused first conv saves ~4 %. In mininet-relu the interleave's Relu moves back onto the phase
+# Convs, where INT8 fuses it (5 % there; nothing to move in MiniNet v1's Selu graph).
 FP32_REWRITES = ["fold_crop_into_convtranspose"]
-INT8_REWRITES = ["fold_crop_into_convtranspose", "fuse_separable", "convtranspose_to_row_phases_hidden"]
+INT8_REWRITES = ["fold_crop_into_convtranspose", "fuse_separable", "convtranspose_to_row_phases_hidden",
+                 "relu_before_data_movement"]
 # Rewrites only reorder float sums; the bound is relative to the largest logit.
 REWRITE_TOLERANCE = 1e-4
 # INT8 SELU: "approx" turns each SELU island into a fitted uint8 lookup (quantize.selu_approx,

@@ -31,6 +31,11 @@ two Slices that keep the first 2H x 2W. Passes:
   (the zero taps); needs the static spatial size (batch may be dynamic).
 - ``fuse_separable``: depthwise + pointwise Conv -> one dense Conv for narrow inputs (the
   3-channel image: ORT's depthwise kernel on 3 channels at full resolution is slow).
+- ``relu_before_data_movement``: a Relu after Reshape/Transpose/Slice (the row-phase interleave)
+  moves in front of them, onto the Conv that feeds them: an element-wise op commutes with pure
+  data movement, and a Relu right after a Conv is fused into it (FP32) or into QLinearConv's
+  output range (INT8), where after the interleave it cost a float round trip (mininet-relu INT8:
+  5 % of the time). Selu is left where it is: its INT8 form is a separate lookup either way.
 """
 
 from __future__ import annotations
@@ -40,7 +45,7 @@ import onnx
 from onnx import helper, numpy_helper
 
 __all__ = ["fold_crop_into_convtranspose", "convtranspose_to_subpixel", "fuse_separable", "subpixel_weights",
-           "row_phase_weights", "REWRITES", "apply_rewrites"]
+           "row_phase_weights", "relu_before_data_movement", "REWRITES", "apply_rewrites"]
 
 
 class _Graph:
@@ -389,6 +394,41 @@ def fuse_separable(model: onnx.ModelProto, max_in_channels: int = 3) -> int:
     return changed
 
 
+_DATA_MOVEMENT = ("Reshape", "Transpose", "Slice")
+
+
+def relu_before_data_movement(model: onnx.ModelProto) -> int:
+    """Relu(Reshape|Transpose|Slice(...(x))) -> Reshape|Transpose|Slice(...(Relu(x))), through chains
+    whose intermediate results have no other reader; returns how many ops a Relu moved past."""
+    moved = 0
+    while True:
+        gr = _Graph(model)
+        producer = {o: n for n in gr.g.node for o in n.output}
+        step = None
+        for relu in gr.g.node:
+            if relu.op_type != "Relu":
+                continue
+            mover = producer.get(relu.input[0])
+            if mover is not None and mover.op_type in _DATA_MOVEMENT and gr.only_consumer(mover.output[0]) is relu:
+                step = relu, mover
+                break
+        if step is None:
+            return moved
+        relu, mover = step
+        x, mid, out = mover.input[0], mover.output[0], relu.output[0]
+        # mover(x) -> mid -> relu -> out   becomes   x -> relu -> fresh -> mover -> out; ``mid``
+        # (and its recorded shape) is gone, ``out`` keeps its shape
+        fresh = gr.unique(f"{x}_relu")
+        relu.input[0], relu.output[0] = x, fresh
+        mover.input[0], mover.output[0] = fresh, out
+        for k in [k for k, vi in enumerate(gr.g.value_info) if vi.name == mid][::-1]:
+            del gr.g.value_info[k]
+        nodes = list(gr.g.node)
+        gr.g.node.remove(relu)
+        gr.g.node.insert(nodes.index(mover), relu)       # keep the node list topologically sorted
+        moved += 1
+
+
 # Name -> pass, in the order ``apply_rewrites`` runs them.
 REWRITES = {
     "fold_crop_into_convtranspose": fold_crop_into_convtranspose,
@@ -397,6 +437,7 @@ REWRITES = {
     "convtranspose_to_row_phases_hidden": lambda m: convtranspose_to_subpixel(m, keep_output_layer=True,
                                                                               interleave="row_phases"),
     "fuse_separable": fuse_separable,
+    "relu_before_data_movement": relu_before_data_movement,
 }
 
 

@@ -242,3 +242,36 @@ def test_compare_logits_counts_agreement_and_label_miou():
     assert r["label_miou_pct"] == pytest.approx(37.5)
     with pytest.raises(ValueError, match="shapes differ"):
         compare_logits([a], [b[:, :2]])
+
+
+@pytest.mark.slow
+def test_relu_moves_before_the_row_phase_interleave_and_outputs_stay():
+    from export.onnx_export import export_onnx
+    from mininet.models import MiniNetReLU
+
+    torch.manual_seed(1)
+    net = MiniNetReLU(2).eval()
+    with torch.no_grad():
+        for mod in net.modules():
+            if getattr(mod, "bias", None) is not None:
+                mod.bias.normal_(0, 0.1)
+    m = export_onnx(net, (128, 64))
+    sites = apply_rewrites(m, ["fold_crop_into_convtranspose", "convtranspose_to_row_phases_hidden",
+                               "relu_before_data_movement"])
+    # each of the 5 row-phase interleaves is Transpose -> Reshape -> Transpose: 3 ops per Relu
+    assert sites["convtranspose_to_row_phases_hidden"] == 5 and sites["relu_before_data_movement"] == 15
+    producer = {o: n for n in m.graph.node for o in n.output}
+    fed_by = collections.Counter(producer[n.input[0]].op_type for n in m.graph.node if n.op_type == "Relu")
+    assert not set(fed_by) & {"Reshape", "Transpose", "Slice"} and fed_by["Conv"] > 0
+    onnx.checker.check_model(m, full_check=True)
+    x = np.random.default_rng(4).random((1, 3, 64, 128), dtype=np.float32) - 0.5
+    with torch.no_grad():
+        ref = net(torch.from_numpy(x)).numpy()
+    got = make_session(m.SerializeToString()).run(None, {"input": x})[0]
+    assert np.abs(got - ref).max() <= 1e-4 * np.abs(ref).max()
+    # a graph without Relu after data movement (MiniNet v1: Selu) is left alone
+    from mininet.models import MiniNet
+
+    v1 = export_onnx(MiniNet(2).eval(), (128, 64))
+    apply_rewrites(v1, ["fold_crop_into_convtranspose", "convtranspose_to_row_phases_hidden"])
+    assert apply_rewrites(v1, ["relu_before_data_movement"])["relu_before_data_movement"] == 0
