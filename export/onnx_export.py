@@ -151,17 +151,13 @@ def _strip_node_metadata(model: onnx.ModelProto) -> None:
 
 def save_model(model: onnx.ModelProto, path: str | Path) -> Path:
     """Save as one file with inline weights (our models are a few MB), atomically."""
-    import os
+    from edge.durable import write_atomic
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
     try:
-        with open(tmp, "wb") as f:
-            f.write(model.SerializeToString())
-        os.replace(tmp, path)
+        write_atomic(path, model.SerializeToString())
     except OSError as e:
-        tmp.unlink(missing_ok=True)
         raise ExportError(f"cannot write {path}: {e.strerror or e}") from None
     return path
 

@@ -3,22 +3,17 @@
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
+
+from edge.durable import write_atomic
 
 __all__ = ["write_reports", "to_markdown"]
 
 
-def _atomic_write(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_text(text, encoding="utf-8")
-    os.replace(tmp, path)
-
-
 def write_reports(report: dict, outdir: Path) -> tuple[Path, Path]:
     j, m = outdir / "export-report.json", outdir / "export-report.md"
-    _atomic_write(j, json.dumps(report, indent=2, sort_keys=False, default=str) + "\n")
-    _atomic_write(m, to_markdown(report))
+    write_atomic(j, json.dumps(report, indent=2, sort_keys=False, default=str) + "\n")
+    write_atomic(m, to_markdown(report))
     return j, m
 
 

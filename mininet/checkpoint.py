@@ -10,8 +10,8 @@ Format (read by ``export`` as well): ``torch.save`` of a dict with ``arch``, ``n
 from __future__ import annotations
 
 import hashlib
+import io
 import json
-import os
 import zipfile
 from pathlib import Path
 from typing import Any
@@ -19,6 +19,7 @@ from typing import Any
 import torch
 from torch import nn
 
+from edge.durable import write_atomic
 from mininet.models import get_model, list_models
 
 __all__ = [
@@ -64,12 +65,11 @@ def save_checkpoint(path: str | Path, ckpt: dict[str, Any]) -> Path:
     data.setdefault("format_version", FORMAT_VERSION)
     if "config" in data and "config_hash" not in data:
         data["config_hash"] = config_hash(data["config"])
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    buf = io.BytesIO()
+    torch.save(data, buf)
     try:
-        torch.save(data, tmp)
-        os.replace(tmp, path)
+        write_atomic(path, buf.getvalue())
     except OSError as e:
-        tmp.unlink(missing_ok=True)
         raise CheckpointError(f"cannot write checkpoint {path}: {e.strerror or e}") from None
     return path
 

@@ -20,6 +20,7 @@ from datetime import datetime, timezone
 from importlib import metadata
 from pathlib import Path
 
+from edge.durable import write_atomic
 from profiles import hostinfo
 from profiles.emulation import emulation_notes, torch_isa_env
 from profiles.report import (
@@ -212,16 +213,6 @@ def _merge_rounds(first: dict, later: dict) -> dict:
     return merged
 
 
-def _write_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    try:
-        tmp.write_text(text, encoding="utf-8")
-        os.replace(tmp, path)
-    except OSError:
-        tmp.unlink(missing_ok=True)
-        raise
-
-
 def _environment_warnings(env: dict, targets: list[Target], spin: bool, n_runs: int | None) -> list[str]:
     w = []
     load1 = env["before"]["load_average"][0]
@@ -402,13 +393,13 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
     from profiles.html import render_html  # numpy-heavy SVG code, only needed now
 
     try:
-        _write_atomic(out / "report.json", json.dumps(report, indent=1))
+        write_atomic(out / "report.json", json.dumps(report, indent=1))
         if invalid:
             print(f"edge-profile: error: {invalid}; wrote {out / 'report.json'} unvalidated", file=sys.stderr)
             return 2
         md = render_markdown(report)
-        _write_atomic(out / "report.md", md)
-        _write_atomic(out / "report.html", render_html(report))
+        write_atomic(out / "report.md", md)
+        write_atomic(out / "report.html", render_html(report))
     except OSError as e:
         raise UsageError(f"{out}: cannot write the reports: {e.strerror or e}") from None
 

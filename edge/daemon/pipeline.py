@@ -39,6 +39,7 @@ from pathlib import Path
 
 from edge.camera import Camera, CameraError
 from edge.daemon.config import ConfigError, DaemonConfig, load_config
+from edge.durable import write_atomic
 from edge.sdnotify import Notifier, watchdog_interval
 
 __all__ = ["Daemon", "DaemonError"]
@@ -61,13 +62,6 @@ class _Counters:
     stored: int = 0
     store_failed: int = 0
     reloads: int = 0
-
-
-def _write_atomic_text(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text, encoding="utf-8")
-    os.chmod(tmp, 0o644)  # `edge-daemon status` is for any local user; the unit's UMask=0027 would hide it
-    os.replace(tmp, path)
 
 
 class Daemon:
@@ -347,7 +341,8 @@ class Daemon:
         path = Path(self.config.service["status_file"])
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
-            _write_atomic_text(path, json.dumps(s, indent=1, default=str))
+            # 0644: `edge-daemon status` is for any local user; the unit's UMask=0027 would hide it
+            write_atomic(path, json.dumps(s, indent=1, default=str), chmod=0o644)
         except OSError as e:
             if not getattr(self, "_status_warned", False):
                 log.warning("daemon: cannot write status file %s: %s", path, e.strerror)

@@ -33,11 +33,11 @@ from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
 from typing import Any
 
+from ..durable import is_disk_full, write_atomic
 from ..security.receiver import NAME_PATTERN, HeaderInvalid, RateLimiter, TokenTable, check_header
 from ..security.secrets import SecretFileError
 from ..security.tls import TLSConfigError, server_context
 from . import envelope as env_mod
-from .store import _is_disk_full, write_atomic
 from .transports.http import CONTENT_TYPE
 from .transports.mqtt import MQTTSecurity, ack_topic, connect_error, new_client, parse_topic
 
@@ -115,7 +115,7 @@ class GroundStore:
                     write_atomic(vdir / f"{env.id}.jpg", env.payload)
                     write_atomic(vdir / f"{env.id}.json", json.dumps(header, indent=1).encode())
                 except OSError as e:
-                    if _is_disk_full(e):
+                    if is_disk_full(e):
                         raise GroundDiskFull(e.errno, f"ground: disk full storing {env.id} in {vdir}") from None
                     raise
             try:
@@ -131,7 +131,7 @@ class GroundStore:
             except sqlite3.Error as e:
                 if self._db.in_transaction:
                     self._db.execute("ROLLBACK")
-                if _is_disk_full(e):
+                if is_disk_full(e):
                     raise GroundDiskFull(28, f"ground: disk full indexing {env.id}") from None
                 raise
         return env, dup

@@ -15,7 +15,6 @@ Because each file carries its own header, a lost or corrupt index can be rebuilt
 
 from __future__ import annotations
 
-import errno
 import fcntl
 import json
 import logging
@@ -29,6 +28,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable, Sequence
 
+from ..durable import TMP_SUFFIX, fsync_dir, is_disk_full, unlink_quiet, write_atomic
 from . import envelope as env_mod
 from .config_dict import from_dict
 
@@ -48,10 +48,8 @@ log = logging.getLogger(__name__)
 MiB = 1 << 20
 _SCHEMA_VERSION = 1
 _ITEM_SUFFIX = ".mnkf"
-_TMP_SUFFIX = ".tmp"
 _RESERVE_NAME = "reserve.bin"
 _RESERVE_BYTES = 256 << 10
-_DISK_FULL_ERRNOS = {errno.ENOSPC, errno.EDQUOT}
 _COUNTERS = ("enqueued", "acked", "evicted", "expired", "rejected", "purged", "lost_missing_file")
 
 
@@ -138,51 +136,6 @@ class OutboxStats:
             f" retrying {self.retrying} acked {self.counters.get('acked', 0)}"
             f" evicted {self.counters.get('evicted', 0)} expired {self.counters.get('expired', 0)}"
         )
-
-
-def _fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY | os.O_DIRECTORY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def write_atomic(path: Path, data: bytes) -> None:
-    """Write ``data`` so that ``path`` either does not exist or holds all of it, across crashes."""
-    tmp = path.with_name(f".{path.name}{_TMP_SUFFIX}")
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o640)
-    try:
-        view = memoryview(data)
-        while view:
-            view = view[os.write(fd, view) :]
-        os.fsync(fd)
-    except BaseException:
-        os.close(fd)
-        _unlink_quiet(tmp)
-        raise
-    os.close(fd)
-    try:
-        os.replace(tmp, path)
-    except BaseException:
-        _unlink_quiet(tmp)
-        raise
-    _fsync_dir(path.parent)  # a rename is durable only once its directory is synced
-
-
-def _unlink_quiet(p: Path) -> None:
-    try:
-        os.unlink(p)
-    except FileNotFoundError:
-        pass
-
-
-def _is_disk_full(e: BaseException) -> bool:
-    if isinstance(e, OSError) and e.errno in _DISK_FULL_ERRNOS:
-        return True
-    if isinstance(e, sqlite3.Error):
-        return getattr(e, "sqlite_errorcode", None) == 13 or "full" in str(e).lower()
-    return False
 
 
 def encode_jpeg(image: Any, quality: int) -> bytes:
@@ -290,7 +243,7 @@ class Outbox:
         except sqlite3.Error as e:
             if db is not None:
                 db.close()
-            if _is_disk_full(e):
+            if is_disk_full(e):
                 raise OutboxDiskFull(f"outbox: disk full opening {self.db_path}: {e}") from None
             if any(w in str(e).lower() for w in ("unable to open", "readonly", "read-only", "locked")):
                 # Not corruption: permissions, a read-only mount or a stuck lock. Do not suggest a rebuild.
@@ -315,14 +268,14 @@ class Outbox:
             seen: set[str] = set()
             for e in list(self._item_files()):
                 name = e.name
-                if name.endswith(_TMP_SUFFIX):
-                    _unlink_quiet(Path(e.path))
+                if name.endswith(TMP_SUFFIX):
+                    unlink_quiet(Path(e.path))
                     out["tmp_removed"] += 1
                     continue
                 item_id = name[: -len(_ITEM_SUFFIX)] if name.endswith(_ITEM_SUFFIX) else None
                 if item_id not in rows:
                     # Written but never committed (crash before commit) or evicted/acked before its unlink.
-                    _unlink_quiet(Path(e.path))
+                    unlink_quiet(Path(e.path))
                     out["orphans_removed"] += 1
                     continue
                 seen.add(item_id)
@@ -338,7 +291,7 @@ class Outbox:
                 self._delete_rows(missing, "lost_missing_file")
                 out["rows_without_file"] = len(missing)
             if out["tmp_removed"] or out["orphans_removed"]:
-                _fsync_dir(self.items_dir)
+                fsync_dir(self.items_dir)
         out["expired"] = len(self.expire())
         return out
 
@@ -354,7 +307,7 @@ class Outbox:
             self._db.execute("BEGIN IMMEDIATE")
             try:
                 for e in list(self._item_files()):
-                    if e.name.endswith(_TMP_SUFFIX) or not e.name.endswith(_ITEM_SUFFIX):
+                    if e.name.endswith(TMP_SUFFIX) or not e.name.endswith(_ITEM_SUFFIX):
                         continue
                     path = Path(e.path)
                     try:
@@ -472,9 +425,9 @@ class Outbox:
                                         f" {self.config.min_free_bytes}, and no lower-priority item to evict")
                 evicted += got
             try:
-                write_atomic(path, blob)
+                write_atomic(path, blob, mode=0o640)
             except OSError as e:
-                if not _is_disk_full(e):
+                if not is_disk_full(e):
                     raise OutboxError(f"outbox: cannot write {path}: {e.strerror}") from None
                 raise OutboxDiskFull(
                     f"outbox: disk full writing item {item_id} ({size} bytes) in {self.items_dir};"
@@ -484,9 +437,9 @@ class Outbox:
             try:
                 victims = self._insert(item_id, priority, created, expires, size, meta)
             except BaseException as e:
-                _unlink_quiet(path)
+                unlink_quiet(path)
                 if isinstance(e, sqlite3.Error):
-                    if _is_disk_full(e):
+                    if is_disk_full(e):
                         raise OutboxDiskFull(
                             f"outbox: disk full committing item {item_id} to {self.db_path}; item not stored,"
                             f" stored items intact{self._evicted_note(evicted)}"
@@ -494,7 +447,7 @@ class Outbox:
                     raise OutboxError(f"outbox: index error storing item {item_id}: {e}") from None
                 raise
             if victims is None:
-                _unlink_quiet(path)
+                unlink_quiet(path)
                 return self._reject(item_id, evicted, "outbox full and every stored item has a higher priority")
             self._unlink_items(victims)
             evicted += victims
@@ -572,9 +525,9 @@ class Outbox:
                     db.execute("ROLLBACK")
                 if isinstance(e, sqlite3.Error):
                     # On a full disk even a DELETE needs journal space: spend the reserve and retry once.
-                    if attempt == 1 and _is_disk_full(e) and self._release_reserve():
+                    if attempt == 1 and is_disk_full(e) and self._release_reserve():
                         continue
-                    if _is_disk_full(e):
+                    if is_disk_full(e):
                         raise OutboxDiskFull(f"outbox: disk full: cannot even evict from {self.db_path};"
                                              f" free space on {self.root}'s filesystem") from None
                     raise OutboxError(f"outbox: index error evicting for {reason}: {e}") from None
@@ -589,7 +542,7 @@ class Outbox:
         if path.exists():
             return
         try:
-            write_atomic(path, bytes(_RESERVE_BYTES))
+            write_atomic(path, bytes(_RESERVE_BYTES), mode=0o640)
         except OSError:
             pass  # no room for it now; retried after the next eviction
 
@@ -768,4 +721,4 @@ class Outbox:
 
     def _unlink_items(self, ids: Iterable[str]) -> None:
         for i in ids:
-            _unlink_quiet(self.items_dir / f"{i}{_ITEM_SUFFIX}")
+            unlink_quiet(self.items_dir / f"{i}{_ITEM_SUFFIX}")

@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from .. import envelope as env_mod
-from ..store import _is_disk_full, write_atomic
+from ...durable import is_disk_full, write_atomic
 from . import ItemRejected, LinkDown, Transport
 from ..config_dict import from_dict
 
@@ -56,7 +56,7 @@ class SpoolTransport(Transport):
             write_atomic(self.dir / f"{item_id}.jpg", env.payload)
             write_atomic(self.dir / f"{item_id}.json", json.dumps(header, indent=1).encode())
         except OSError as e:
-            what = "disk full" if _is_disk_full(e) else e.strerror
+            what = "disk full" if is_disk_full(e) else e.strerror
             raise LinkDown(f"spool: cannot write to {self.dir}: {what}") from None
         self._acks.append(item_id)
 
