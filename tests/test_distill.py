@@ -128,6 +128,7 @@ iterations = 3
 batch_size = 2
 val_every = 3
 checkpoint_every = 3
+snapshot_every = 2
 log_every = 1
 num_workers = 0
 threads = 1
@@ -156,6 +157,10 @@ def test_a_distilled_run_caches_its_teacher_once(tmp_path, capsys):
     cfg = load_config(_recipe(tmp_path, 1.0))
     summary = train(cfg, tmp_path / "run", progress=False)
     assert summary["stopped_at"] == 3
+    # weights kept at every snapshot_every-th iteration, without the resume state
+    from mininet.checkpoint import read_checkpoint
+    snap = read_checkpoint(tmp_path / "run" / "iter2.pt")
+    assert snap["iteration"] == 2 and "optimizer" not in snap and not (tmp_path / "run" / "iter3.pt").exists()
     cached = list((tmp_path / "cache").glob("*/*.png"))
     assert len(cached) == 5                                 # 3 labelled images + 2 unlabelled frames
     stamps = {p: p.stat().st_mtime_ns for p in cached}

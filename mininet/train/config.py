@@ -26,7 +26,7 @@ DEFAULTS: dict[str, Any] = {
     "train": {
         "iterations": 20000, "batch_size": 8, "lr": 1e-3, "lr_min": 1e-6, "poly_power": 0.9,
         "class_weight_power": 0.5, "iou_loss_weight": 0.0, "distill_weight": 0.0, "ema_decay": 0.0, "class_weight_samples": 64, "seed": 0, "val_every": 500,
-        "checkpoint_every": 250, "crop_size": [], "init_from": "", "log_every": 10, "num_workers": 1, "threads": 0, "device": "auto",
+        "checkpoint_every": 250, "snapshot_every": 0, "crop_size": [], "init_from": "", "log_every": 10, "num_workers": 1, "threads": 0, "device": "auto",
     },
 }
 _PATH_KEYS = ("path", "annotations", "images", "words_dir", "vocab_icdar")

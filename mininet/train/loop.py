@@ -23,7 +23,7 @@ import torch.distributed as dist
 from torch.utils.data import DataLoader, Sampler
 
 from edge.contract import preprocess
-from mininet.checkpoint import config_hash, read_checkpoint, save_checkpoint
+from mininet.checkpoint import config_hash, read_checkpoint, release_checkpoint, save_checkpoint
 from mininet.data.augment import AugmentConfig
 from mininet.data.datasets import MixtureDataset, build_source, median_frequency_weights
 from mininet.data.icdar2015 import IGNORE_INDEX
@@ -387,6 +387,7 @@ def train(config: dict, out_dir: str | Path, resume: str | Path | None = None,
         bar = tqdm(total=iterations, initial=start, unit="it", dynamic_ncols=True, mininterval=0.5 if tty else 30)
 
     metric_key = "iou" if num_classes == 2 else "miou"
+    snapshot_every = int(tcfg.get("snapshot_every") or 0)
     last_metrics: dict = {}
     net.train()
     t_last, it_last = time.perf_counter(), start
@@ -417,7 +418,8 @@ def train(config: dict, out_dir: str | Path, resume: str | Path | None = None,
             log({"kind": "train", "iteration": done, "loss": round(lval, 5), "lr": sched.get_last_lr()[0],
                  "it_per_s": round(ips, 3), "time": round(time.time(), 1)})
         do_val = val_source is not None and (done % int(tcfg["val_every"]) == 0 or done == iterations)
-        do_ckpt = done % int(tcfg["checkpoint_every"]) == 0 or done in (iterations, stop) or do_val
+        do_ckpt = (done % int(tcfg["checkpoint_every"]) == 0 or done in (iterations, stop) or do_val
+                   or (snapshot_every and done % snapshot_every == 0))
         if main and do_val:
             last_metrics = validate(ema.model() if ema.enabled else model, val_source, size, num_classes, device,
                                     int(dcfg.get("val_limit") or 0), class_names)
@@ -429,6 +431,9 @@ def train(config: dict, out_dir: str | Path, resume: str | Path | None = None,
                 bar.write(f"iteration {done}: val {metric_key} {last_metrics.get(metric_key)} (best {best} @ {best_it})")
         if main and do_ckpt:
             checkpoint(done, last_metrics, out_dir / "last.pt")
+            if snapshot_every and done % snapshot_every == 0:
+                # weights at fixed iterations, for comparing runs at equal training (ablations)
+                release_checkpoint(out_dir / "last.pt", out_dir / f"iter{done}.pt")
             try:
                 _plot(log_path, png_path)
             except Exception as e:  # a plot must never stop training
