@@ -21,6 +21,7 @@ from importlib import metadata
 from pathlib import Path
 
 from edge.durable import write_atomic
+from edge.host_cpu import physical_core_cpus
 from profiles import hostinfo
 from profiles.emulation import emulation_notes, torch_isa_env
 from profiles.report import (
@@ -272,7 +273,7 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
     unique: dict[tuple, dict] = {}
     warnings: list[str] = []
     for t in targets:
-        cpus = hostinfo.physical_core_cpus(t.threads)
+        cpus = physical_core_cpus(t.threads)
         if len(cpus) < t.threads:
             warnings.append(f"{t.name}: {t.threads} threads but only {len(cpus)} CPU(s) available here: "
                             "threads share cores, latencies are inflated")

@@ -28,7 +28,7 @@ def torch_isa_env(target: Target, host_arch: str) -> tuple[dict[str, str], str]:
 
 
 def emulation_notes(target: Target, host: dict, cpus: list[int]) -> tuple[bool, list[str]]:
-    """(emulated?, explanations). ``host`` is :func:`profiles.hostinfo.host_cpu`."""
+    """(emulated?, explanations). ``host`` is :func:`edge.host_cpu.host_cpu`."""
     if target.is_host:
         return False, []
     if host.get("model") == target.cpu_model and host.get("isa_tier") == target.isa_tier:

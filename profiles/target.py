@@ -128,7 +128,7 @@ def parse_target(data: dict, source: str = "<dict>") -> Target:
 
     uses_host = any(data.get(k) == HOST for k in _FIELDS)
     if uses_host:
-        from profiles.hostinfo import host_cpu  # local: hostinfo reads /proc, only needed here
+        from edge.host_cpu import host_cpu  # local: it reads /proc, only needed here
 
         cpu = host_cpu()
         data = dict(data)

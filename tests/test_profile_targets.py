@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 
 from profiles.emulation import emulation_notes, torch_isa_env
-from profiles.hostinfo import host_cpu, isa_tier_from_flags, physical_core_cpus
+from edge.host_cpu import host_cpu, isa_tier_from_flags, physical_core_cpus
 from edge.tomlfile import tomllib
 from profiles.target import ISA_TIERS, TARGETS_DIR, TargetError, list_targets, load_target, parse_target
 
