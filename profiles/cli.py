@@ -29,7 +29,7 @@ from profiles.report import (
     render_markdown, validate_report,
 )
 from profiles.stats import latency_stats
-from profiles.target import Target, TargetError, known_presets, list_targets, load_target
+from edge.target import Target, TargetError, list_targets, load_target
 
 __all__ = ["main", "build_parser"]
 
@@ -77,7 +77,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="edge-profile",
         description="Profile ONNX models (FP32/INT8) and torch checkpoints under target CPU thread limits.",
-        epilog=f"Targets: {', '.join(list_targets())} (profiles/targets/*.toml), or a path to a .toml file.")
+        epilog=f"Targets: {', '.join(list_targets())} (edge/targets/*.toml), or a path to a .toml file.")
     p.add_argument("models", nargs="+", metavar="MODEL",
                    help=".onnx model, .pt/.pth checkpoint (torch reference), or an edge-export folder (its .onnx files)")
     p.add_argument("--target", action="append", required=True, metavar="NAME", help="target profile (repeatable)")
@@ -301,9 +301,6 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
             unique[key]["targets"].append(t.name)
             plan.append((t, p, name, kind, emulated, key))
     warnings += _environment_warnings(env, targets, args.spin, runs)
-    if known_presets() is None:
-        warnings.append("quantize.presets is not importable here: the targets' quantization_preset names "
-                        "were not checked")
 
     # Rounds interleave the measurements (A B C, A B C, ...) so that load drifting on a shared
     # machine hits every model alike: ratios measured side by side, not one after the other.

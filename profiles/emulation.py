@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from profiles.target import X86_TIERS, Target
+from edge.target import X86_TIERS, Target
 
 __all__ = ["emulation_notes", "torch_isa_env", "ONEDNN_ISA", "ATEN_CAPABILITY"]
 

@@ -329,7 +329,7 @@ def test_threads_and_pinning_come_from_the_profile(tmp_path):
 
     allowed = sorted(os.sched_getaffinity(0))
     d = Daemon(parse_config({"service": {"profile": "rpi5"}}, check_files=False))
-    assert d.threads == 2 and d.profile_name == "rpi5"  # profiles/targets/rpi5.toml: threads = 2
+    assert d.threads == 2 and d.profile_name == "rpi5"  # edge/targets/rpi5.toml: threads = 2
     assert d.cpus == allowed[-2:]
     d = Daemon(parse_config({"service": {"threads": 1, "cpus": [allowed[0]]}}, check_files=False))
     assert d.threads == 1 and d.cpus == [allowed[0]]

@@ -7,7 +7,7 @@ import pytest
 from profiles.emulation import emulation_notes, torch_isa_env
 from edge.host_cpu import host_cpu, isa_tier_from_flags, physical_core_cpus
 from edge.tomlfile import tomllib
-from profiles.target import ISA_TIERS, TARGETS_DIR, TargetError, list_targets, load_target, parse_target
+from edge.target import ISA_TIERS, TARGETS_DIR, TargetError, list_targets, load_target, parse_target
 
 REQUIRED_TARGETS = {"nuc-i5-6260u", "i5-8600k", "host-2t"}
 
@@ -35,6 +35,9 @@ def test_presets_named_by_targets_exist_in_quantize():
     presets = pytest.importorskip("quantize.presets")
     for name in list_targets():
         assert load_target(name).quantization_preset in presets.list_presets()
+    # edge.target checks preset names against the ISA tiers without importing quantize: the two
+    # lists must stay the same.
+    assert sorted(presets.list_presets()) == sorted(ISA_TIERS)
 
 
 def test_host_target_resolves_to_this_machine():
@@ -79,8 +82,7 @@ def test_missing_key_is_named():
         parse_target(data)
 
 
-def test_unknown_preset_rejected_when_quantize_is_importable():
-    pytest.importorskip("quantize.presets")
+def test_unknown_preset_rejected():
     with pytest.raises(TargetError, match="not a known preset"):
         parse_target({**GOOD, "quantization_preset": "fp4-magic"})
 
@@ -154,9 +156,9 @@ class Block:
         if name.split(".")[0] in {"torch", "torchvision", "mininet"}:
             raise ImportError(f"blocked: {name}")
 sys.meta_path.insert(0, Block())
-for m in ("profiles.cli", "profiles.measure", "profiles.html", "profiles.report", "profiles.target"):
+for m in ("profiles.cli", "profiles.measure", "profiles.html", "profiles.report", "edge.target"):
     importlib.import_module(m)
-from profiles.target import load_target
+from edge.target import load_target
 load_target("nuc-i5-6260u"); load_target("host-2t")
 print(sorted({m.split(".")[0] for m in sys.modules} & {"torch", "mininet"}))
 """

@@ -236,10 +236,8 @@ def _check_cross(cfg: DaemonConfig, source: str, check_files: bool) -> None:
         raise ConfigError(f"{source}: [uplink] {e}") from None
     cfg.uplink = {"transport": transport, "settings": settings, "config": up}
     if cfg.service["profile"]:
-        try:
-            from profiles.target import TargetError, load_target
-        except ImportError:
-            raise ConfigError(f"{source}: [service] profile is set but the profiles package is not installed")
+        from edge.target import TargetError, load_target
+
         try:
             load_target(cfg.service["profile"])
         except TargetError as e:

@@ -99,7 +99,8 @@ class Daemon:
         svc = self.config.service
         threads, name = svc["threads"], ""
         if svc["profile"]:
-            from profiles.target import load_target  # stdlib-only module; validated at config load
+            from edge.target import load_target  # validated at config load
+
             target = load_target(svc["profile"])
             name = target.name
             threads = threads or target.threads

@@ -2,7 +2,7 @@
 
 A profile says what the target CPU is (instruction-set tier, cores), how much of it MiniNet may
 use (``threads``: the rest belongs to V-SLAM and the flight stack), which INT8 preset suits it,
-and the budgets a model must fit. Files live in ``profiles/targets/<name>.toml``; a path to any
+and the budgets a model must fit. Files live in ``edge/targets/<name>.toml``; a path to any
 other ``.toml`` works too. Every problem is a :class:`TargetError` with a one-line message.
 """
 
@@ -17,13 +17,13 @@ from edge.tomlfile import read_toml
 
 __all__ = [
     "TargetError", "Target", "ISA_TIERS", "TARGETS_DIR", "list_targets", "load_target", "parse_target",
-    "known_presets",
 ]
 
 TARGETS_DIR = Path(__file__).resolve().parent / "targets"
 
-# Ordered weakest to strongest within x86; "neon" is the ARM64 tier. The names match
-# quantize.presets so a tier names its default preset.
+# Ordered weakest to strongest within x86; "neon" is the ARM64 tier. Each tier names its INT8
+# preset in quantize.presets, and those are all the presets there are (a test keeps them equal),
+# so a profile's quantization_preset is checked here without importing quantize.
 ISA_TIERS = ("avx2", "avx-vnni", "avx512-vnni", "amx", "neon")
 X86_TIERS = ISA_TIERS[:4]
 ARCHES = ("x86_64", "aarch64")
@@ -78,21 +78,12 @@ _FIELDS: dict[str, tuple[tuple[type, ...], bool, bool]] = {
 }
 
 
-def known_presets() -> list[str] | None:
-    """Preset names from ``quantize.presets``, or None when that module is not importable here."""
-    try:
-        from quantize.presets import list_presets
-    except ImportError:
-        return None
-    return list_presets()
-
-
 def list_targets(directory: Path = TARGETS_DIR) -> list[str]:
     return sorted(p.stem for p in directory.glob("*.toml"))
 
 
 def load_target(name_or_path: str, directory: Path = TARGETS_DIR) -> Target:
-    """Load ``profiles/targets/<name>.toml``, or the file at a path ending in ``.toml``."""
+    """Load ``edge/targets/<name>.toml``, or the file at a path ending in ``.toml``."""
     if name_or_path.endswith(".toml") or os.sep in name_or_path:
         path = Path(name_or_path)
     else:
@@ -164,9 +155,8 @@ def parse_target(data: dict, source: str = "<dict>") -> Target:
             raise fail(f"{key} must be a positive number, got {v}")
 
     preset = data.get("quantization_preset", tier)
-    presets = known_presets()
-    if presets is not None and preset not in presets:
-        raise fail(f"quantization_preset {preset!r} is not a known preset ({', '.join(presets)})")
+    if preset not in ISA_TIERS:
+        raise fail(f"quantization_preset {preset!r} is not a known preset ({', '.join(sorted(ISA_TIERS))})")
 
     return Target(
         name=name, description=data.get("description", ""), cpu_model=data["cpu_model"],
