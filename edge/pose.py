@@ -20,6 +20,7 @@ from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
+from pymavlink.quaternion import QuaternionBase  # numpy only: does not load a MAVLink dialect
 
 __all__ = [
     "Pose",
@@ -35,18 +36,9 @@ _EARTH_RADIUS_M = 6_378_137.0
 
 
 def quat_from_euler(roll: float, pitch: float, yaw: float) -> np.ndarray:
-    """(w, x, y, z) from MAVLink ATTITUDE angles (aeronautical frame, ZYX intrinsic, radians)."""
-    cr, sr = math.cos(roll / 2), math.sin(roll / 2)
-    cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
-    cy, sy = math.cos(yaw / 2), math.sin(yaw / 2)
-    return np.array(
-        [
-            cr * cp * cy + sr * sp * sy,
-            sr * cp * cy - cr * sp * sy,
-            cr * sp * cy + sr * cp * sy,
-            cr * cp * sy - sr * sp * cy,
-        ]
-    )
+    """(w, x, y, z) from MAVLink ATTITUDE angles (aeronautical frame, ZYX intrinsic, radians),
+    by pymavlink's own conversion (the one MAVLink tools use)."""
+    return np.asarray(QuaternionBase([roll, pitch, yaw]).q, dtype=float)
 
 
 def euler_from_quat(q: np.ndarray) -> tuple[float, float, float]:

@@ -12,7 +12,8 @@ import time
 import pytest
 
 from edge.mavlink import (CameraComponent, MavlinkError, MavlinkLink, Telemetry, TimesyncFilter,
-                          euler_to_quaternion, mavlink, parse_connection)
+                          mavlink, parse_connection)
+from edge.pose import quat_from_euler
 from pymavlink import mavutil
 
 # The fake autopilot "booted" 5 s before this module was imported: its boot clock = monotonic − this.
@@ -59,7 +60,7 @@ class FakeAutopilot(threading.Thread):
                 boot_ms = self.boot_ns() // 1_000_000
                 if k % 10 == 0:
                     mav.heartbeat_send(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 0, 4)
-                q = euler_to_quaternion(0.0, 0.0, 0.01 * k)
+                q = quat_from_euler(0.0, 0.0, 0.01 * k)
                 mav.attitude_quaternion_send(boot_ms, *q, 0, 0, 0)
                 if k % 5 == 0:
                     mav.global_position_int_send(boot_ms, int(-35.36e7), int(149.16e7), 584_000, 20_000, 0, 0, 0, 0)
@@ -107,8 +108,8 @@ def test_missing_serial_device_is_a_clear_error():
         MavlinkLink("serial:/dev/ttyNOPE0:57600").open()
 
 
-def test_euler_to_quaternion_matches_known_rotation():
-    w, x, y, z = euler_to_quaternion(0.0, 0.0, math.pi / 2)  # yaw 90°
+def test_quat_from_euler_matches_known_rotation():
+    w, x, y, z = quat_from_euler(0.0, 0.0, math.pi / 2)  # yaw 90°
     assert w == pytest.approx(math.cos(math.pi / 4)) and z == pytest.approx(math.sin(math.pi / 4))
     assert x == pytest.approx(0) and y == pytest.approx(0)
 
@@ -288,12 +289,12 @@ def test_capture_quaternion_is_vehicle_attitude_composed_with_the_mount(link):
     from edge.mavlink.camera_component import quat_multiply
 
     link.send = lambda fn: True  # not opened; only the composition is checked
-    down = euler_to_quaternion(0.0, math.radians(-90), 0.0)
+    down = quat_from_euler(0.0, math.radians(-90), 0.0)
     cam = CameraComponent(link, None, heartbeat_hz=0, mount_q=down)
 
     class P:
         lat, lon, alt, relative_alt = 1.0, 2.0, 3.0, None
-        q = euler_to_quaternion(0.0, 0.0, math.radians(90))  # heading east
+        q = quat_from_euler(0.0, 0.0, math.radians(90))  # heading east
 
     c = cam.image_captured(time.monotonic(), P())
     assert c.q == pytest.approx(quat_multiply(P.q, down))

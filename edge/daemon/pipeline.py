@@ -251,14 +251,14 @@ class Daemon:
         self.telemetry.on_local.append(lambda t, x, y, z: t is not None and pb.add_local_ned(t, x, y, z))
         import math
 
-        from edge.mavlink import euler_to_quaternion
+        from edge.pose import quat_from_euler
 
         frame = self.camera.frame_size
         roll, pitch, yaw = (math.radians(a) for a in self.config.camera["mount_rpy_deg"])
         self.camera_component = CameraComponent(
             self.link, self.telemetry, healthy=self.healthy, heartbeat_hz=m["heartbeat_hz"],
             next_index=self.outbox.stats().counters.get("enqueued", 0), resolution=frame,
-            mount_q=euler_to_quaternion(roll, pitch, yaw))
+            mount_q=tuple(quat_from_euler(roll, pitch, yaw)))
 
     # -- health ------------------------------------------------------------------------------
 

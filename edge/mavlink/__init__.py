@@ -6,8 +6,8 @@ Importing this package selects MAVLink 2 (``MAVLINK20=1``) before pymavlink buil
 
 from .link import LinkStats, MavlinkError, MavlinkLink, mavlink, parse_connection  # noqa: F401  (sets MAVLINK20 first)
 from .timesync import TimesyncFilter
-from .telemetry import DEFAULT_RATES_HZ, Telemetry, euler_to_quaternion
+from .telemetry import DEFAULT_RATES_HZ, Telemetry
 from .camera_component import CameraComponent, Capture
 
 __all__ = ["MavlinkLink", "MavlinkError", "LinkStats", "parse_connection", "mavlink", "TimesyncFilter",
-           "Telemetry", "DEFAULT_RATES_HZ", "euler_to_quaternion", "CameraComponent", "Capture"]
+           "Telemetry", "DEFAULT_RATES_HZ", "CameraComponent", "Capture"]

@@ -19,17 +19,17 @@
 from __future__ import annotations
 
 import logging
-import math
 import threading
 import time
 from collections import deque
 from typing import Callable
 
+from ..pose import quat_from_euler
 from .link import MavlinkLink, mavlink
 from .timesync import TimesyncFilter
 from .worker import Worker
 
-__all__ = ["Telemetry", "euler_to_quaternion", "DEFAULT_RATES_HZ"]
+__all__ = ["Telemetry", "DEFAULT_RATES_HZ"]
 
 log = logging.getLogger("edge.mavlink")
 
@@ -39,17 +39,6 @@ _BOOT_JUMP_BACK_MS = 1000
 _ENVELOPE_LEN = 200
 _INTERVAL_TRIES = 3
 _INTERVAL_RETRY_S = 1.0
-
-
-def euler_to_quaternion(roll: float, pitch: float, yaw: float) -> tuple[float, float, float, float]:
-    """Aeronautical ZYX (yaw, pitch, roll) Euler angles in rad → (w, x, y, z)."""
-    cr, sr = math.cos(roll / 2), math.sin(roll / 2)
-    cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
-    cy, sy = math.cos(yaw / 2), math.sin(yaw / 2)
-    return (cr * cp * cy + sr * sp * sy,
-            sr * cp * cy - cr * sp * sy,
-            cr * sp * cy + sr * cp * sy,
-            cr * cp * sy - sr * sp * cy)
 
 
 class Telemetry(Worker):
@@ -250,7 +239,7 @@ class Telemetry(Worker):
     def _on_att(self, msg, t_rx: float) -> None:
         if not self._from_autopilot(msg) or self._have_attitude_q:
             return
-        self._emit_attitude(msg.time_boot_ms, t_rx, euler_to_quaternion(msg.roll, msg.pitch, msg.yaw))
+        self._emit_attitude(msg.time_boot_ms, t_rx, tuple(quat_from_euler(msg.roll, msg.pitch, msg.yaw)))
 
     def _emit_attitude(self, boot_ms: int, t_rx: float, q: tuple) -> None:
         self._note_boot_time(boot_ms, t_rx)
