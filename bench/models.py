@@ -21,13 +21,13 @@ import time
 import warnings
 from pathlib import Path
 
-import numpy as np
 import onnxruntime as ort
 import torch
 
 from edge.onnx_session import make_session
 from mininet.macs import count_macs
 from mininet.models import get_model
+from profiles.stats import latency_stats
 from roofline import sgemm_gflops  # bench/roofline.py, beside this script
 
 WIDTH, HEIGHT = 512, 256
@@ -92,10 +92,10 @@ def main(argv: list[str] | None = None) -> dict:
         flops = 2 * e["macs"]
         row = {"model": e["name"], "params": e["params"], "gmacs": e["macs"] / 1e9}
         for key in ("torch", "ort"):
-            t = np.asarray(e[key])
-            p50 = float(np.percentile(t, 50))
+            stats = latency_stats(e[key])
+            p50 = stats["p50"]
             row[f"{key}_p50_ms"] = p50
-            row[f"{key}_p90_ms"] = float(np.percentile(t, 90))
+            row[f"{key}_p90_ms"] = stats["p90"]
             row[f"{key}_gflops"] = flops / (p50 / 1e3) / 1e9
             row[f"{key}_roofline_ratio"] = p50 / (flops / (sgemm * 1e9) * 1e3)
         rows.append(row)

@@ -13,14 +13,16 @@ from typing import Any
 import numpy as np
 
 from edge.onnx_session import make_session
+from profiles.stats import latency_stats
 
 __all__ = ["measure_side_by_side", "summarise"]
 
 
 def summarise(times_s: list[float]) -> dict[str, float]:
-    a = np.asarray(times_s) * 1e3
-    return {"p50_ms": round(float(np.percentile(a, 50)), 3), "p90_ms": round(float(np.percentile(a, 90)), 3),
-            "mean_ms": round(float(a.mean()), 3), "min_ms": round(float(a.min()), 3), "n": int(a.size)}
+    """The export report's latency keys, from the profiler's one summary (profiles.stats)."""
+    s = latency_stats(np.asarray(times_s) * 1e3)
+    return {"p50_ms": round(s["p50"], 3), "p90_ms": round(s["p90"], 3), "mean_ms": round(s["mean"], 3),
+            "min_ms": round(s["min"], 3), "n": s["n"]}
 
 
 def measure_side_by_side(models: dict[str, Any], x: np.ndarray, rounds: int = 10, per_round: int = 10,
