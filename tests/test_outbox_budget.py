@@ -10,8 +10,9 @@ import time
 import numpy as np
 import pytest
 
-from edge.outbox import DeficitBucket, Outbox, OutboxConfig, RadioConfig, RadioStatusAdapter, Uplink, UplinkConfig
+from edge.outbox import Outbox, OutboxConfig, RadioConfig, RadioStatusAdapter, Uplink, UplinkConfig
 from edge.outbox import envelope as env_mod
+from edge.token_bucket import TokenBucket
 from edge.outbox.reencode import ReencodeError, fit_to_cap
 from edge.outbox.transports import Transport
 from edge.outbox.transports.http import HTTPConfig, HTTPTransport
@@ -42,7 +43,7 @@ def max_window(events: list[tuple[float, int]], window: float) -> int:
 
 def test_item_larger_than_burst_is_paced_not_starved():
     clock = FakeClock()
-    b = DeficitBucket(rate=1000, burst=500, clock=clock)
+    b = TokenBucket(rate=1000, burst=500, clock=clock)
     assert b.wait_time() == 0
     b.consume(3000)  # six times the burst: allowed once, then paid back
     assert b.wait_time() == pytest.approx(2.5)
@@ -55,7 +56,7 @@ def test_item_larger_than_burst_is_paced_not_starved():
 def test_deficit_bucket_bounds_every_window():
     clock = FakeClock()
     rate, burst = 10_000, 2_000
-    b = DeficitBucket(rate, burst, clock)
+    b = TokenBucket(rate, burst, clock)
     rng = np.random.default_rng(0)
     sent = []
     for _ in range(2000):

@@ -12,7 +12,7 @@ Typical use on the drone (the daemon does this)::
     print(box.stats().line(), up.stats.line())
 """
 
-from .budget import DeficitBucket, RadioConfig, RadioStatusAdapter
+from .budget import RadioConfig, RadioStatusAdapter
 from .envelope import Envelope, EnvelopeError
 from .store import Enqueued, Outbox, OutboxConfig, OutboxCorrupt, OutboxDiskFull, OutboxError, OutboxStats, StoredItem
 from .transports import ItemRejected, LinkDown, Transport, TransportError, make_transport
@@ -22,7 +22,7 @@ __all__ = [
     "Outbox", "OutboxConfig", "OutboxStats", "StoredItem", "Enqueued",
     "OutboxError", "OutboxCorrupt", "OutboxDiskFull",
     "Uplink", "UplinkConfig", "UplinkStats",
-    "DeficitBucket", "RadioStatusAdapter", "RadioConfig",
+    "RadioStatusAdapter", "RadioConfig",
     "Transport", "TransportError", "LinkDown", "ItemRejected", "make_transport",
     "Envelope", "EnvelopeError",
 ]

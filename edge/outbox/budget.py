@@ -1,9 +1,7 @@
-"""The uplink's bandwidth budget: a byte token bucket with deficit accounting, and link adaptation.
+"""The uplink's bandwidth budget under link adaptation: RADIO_STATUS slows it as ArduPilot does.
 
-Token-bucket libraries are all-or-nothing per request, so an item larger than the bucket would
-never go. Here a send is allowed whenever the balance is >= 0 and may drive it negative; refill
-pays the deficit back before the next send. Over any window W the bytes sent are therefore at most
-``burst + rate*W + one item``, and an item of any size is paced, never starved.
+The budget itself is a byte :class:`edge.token_bucket.TokenBucket` with deficit accounting
+(an item of any size is paced, never starved); this module says how fast it may refill.
 """
 
 from __future__ import annotations
@@ -12,41 +10,12 @@ import time
 from dataclasses import dataclass
 from typing import Any, Callable
 
-__all__ = ["DeficitBucket", "RadioStatusAdapter", "RadioConfig"]
+__all__ = ["RadioStatusAdapter", "RadioConfig", "scaled_rate"]
 
 
-class DeficitBucket:
-    def __init__(self, rate: float, burst: float, clock: Callable[[], float] = time.monotonic):
-        if not rate > 0:
-            raise ValueError(f"budget: rate must be > 0 bytes/s, got {rate!r}")
-        if burst < 0:
-            raise ValueError(f"budget: burst must be >= 0 bytes, got {burst!r}")
-        self.base_rate = float(rate)
-        self.rate = float(rate)
-        self.burst = float(burst)
-        self._clock = clock
-        self._t = clock()
-        self.tokens = float(burst)  # start full: a fresh link may send one burst at once
-
-    def _refill(self, now: float) -> None:
-        if now > self._t:
-            self.tokens = min(self.burst, self.tokens + (now - self._t) * self.rate)
-            self._t = now
-
-    def set_factor(self, factor: float, now: float | None = None) -> None:
-        """Scale the rate (link adaptation); tokens earned so far keep the old rate."""
-        self._refill(self._clock() if now is None else now)
-        self.rate = self.base_rate * max(0.0, min(1.0, factor)) or self.base_rate * 1e-3
-
-    def wait_time(self, now: float | None = None) -> float:
-        """Seconds until a send is allowed (0 if now)."""
-        now = self._clock() if now is None else now
-        self._refill(now)
-        return 0.0 if self.tokens >= 0 else -self.tokens / self.rate
-
-    def consume(self, nbytes: int, now: float | None = None) -> None:
-        self._refill(self._clock() if now is None else now)
-        self.tokens -= nbytes
+def scaled_rate(base_rate: float, factor: float) -> float:
+    """The budget's rate under link adaptation: ``factor`` clamped to [0, 1], never quite zero."""
+    return base_rate * max(0.0, min(1.0, factor)) or base_rate * 1e-3
 
 
 @dataclass

@@ -17,7 +17,8 @@ import time
 from dataclasses import dataclass
 from typing import Any, Callable
 
-from .budget import DeficitBucket, RadioStatusAdapter
+from ..token_bucket import TokenBucket
+from .budget import RadioStatusAdapter, scaled_rate
 from .reencode import ReencodeError, fit_to_cap
 from .store import Outbox, OutboxError
 from .transports import ItemRejected, LinkDown, Transport
@@ -97,7 +98,7 @@ class Uplink:
         self.radio = radio
         self._clock = clock
         transport.bind_vehicle(outbox.config.vehicle)
-        self.bucket = DeficitBucket(self.config.rate_bytes_s, self.config.burst_bytes, clock)
+        self.bucket = TokenBucket(self.config.rate_bytes_s, self.config.burst_bytes, clock)
         self._inflight: dict[str, float] = {}  # id -> monotonic send time
         self._link_failures = 0
         self._link_retry_at = 0.0
@@ -131,7 +132,7 @@ class Uplink:
             self.outbox.expire()
             self._next_expire = now + self.config.expire_every_s
         if self.radio is not None:
-            self.bucket.set_factor(self.radio.factor(now), now)
+            self.bucket.set_rate(scaled_rate(self.config.rate_bytes_s, self.radio.factor(now)), now)
         with self._stats_lock:
             self._stats.rate_bytes_s = self.bucket.rate
         if now < self._link_retry_at:

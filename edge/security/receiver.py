@@ -18,6 +18,7 @@ import threading
 import time
 from typing import Any
 
+from ..token_bucket import TokenBucket
 from .secrets import SecretFileError, read_secret
 
 __all__ = ["TokenTable", "RateLimiter", "HEADER_SCHEMA", "check_header", "HeaderInvalid", "NAME_PATTERN",
@@ -86,34 +87,33 @@ class TokenTable:
 
 
 class RateLimiter:
-    """A token bucket per key (vehicle, or client address for refused requests)."""
+    """A token bucket (edge.token_bucket) per key: vehicle, or client address for refused requests."""
 
     def __init__(self, rate_per_s: float, burst: float, clock=time.monotonic, max_keys: int = 10_000):
         if not rate_per_s > 0 or not burst >= 1:
             raise ValueError(f"rate limit: rate must be > 0 and burst >= 1, got {rate_per_s!r}/{burst!r}")
         self.rate, self.burst, self._clock, self.max_keys = float(rate_per_s), float(burst), clock, max_keys
-        self._buckets: dict[str, tuple[float, float]] = {}  # key -> (tokens, last time)
+        self._buckets: dict[str, TokenBucket] = {}
         self._lock = threading.Lock()
 
     def allow(self, key: str) -> tuple[bool, float]:
         """(allowed, seconds until the next request would be allowed)."""
         now = self._clock()
         with self._lock:
-            tokens, last = self._buckets.get(key, (self.burst, now))
-            tokens = min(self.burst, tokens + (now - last) * self.rate)
-            if tokens >= 1.0:
-                self._store(key, tokens - 1.0, now)
-                return True, 0.0
-            self._store(key, tokens, now)
-            return False, (1.0 - tokens) / self.rate
+            bucket = self._buckets.get(key)
+            if bucket is None:
+                self._forget_full(now)
+                bucket = self._buckets[key] = TokenBucket(self.rate, self.burst, self._clock, now)
+            wait = bucket.wait_time(now, need=1.0)
+            if wait == 0.0:
+                bucket.consume(1.0, now)
+            return wait == 0.0, wait
 
-    def _store(self, key: str, tokens: float, now: float) -> None:
-        if key not in self._buckets and len(self._buckets) >= self.max_keys:
+    def _forget_full(self, now: float) -> None:
+        if len(self._buckets) >= self.max_keys:
             # Many source addresses: forget buckets that have refilled (they would allow anyway).
-            full = [k for k, (t, last) in self._buckets.items() if t + (now - last) * self.rate >= self.burst]
-            for k in full:
+            for k in [k for k, b in self._buckets.items() if b.refill(now) >= self.burst]:
                 del self._buckets[k]
-        self._buckets[key] = (tokens, now)
 
 
 # The header edge.outbox.envelope writes. Anything else is refused before a byte is stored.
