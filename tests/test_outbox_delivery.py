@@ -14,7 +14,7 @@ import pytest
 
 from edge.outbox import Outbox, OutboxConfig, Uplink, UplinkConfig, make_transport
 from edge.outbox import envelope as env_mod
-from edge.outbox.ground import GroundHTTPServer, GroundStore
+from ground.store import GroundHTTPServer, GroundStore
 from edge.outbox.transports import ItemRejected, Transport
 
 from outbox_helpers import MOSQUITTO, Ground, Mosquitto, free_port, ground_db, jpeg, wait_for

@@ -74,7 +74,7 @@ def test_systemd_credentials_directory_copy_is_preferred(tmp_path, monkeypatch):
 
 def test_edge_ground_refuses_to_start_with_a_readable_token_file(tmp_path):
     tokens = secret_file(tmp_path / "tokens", f"uav1 {'t' * 40}\n", mode=0o644)
-    r = run("-m", "edge.outbox.ground", "--root", str(tmp_path / "g"), "--http", "127.0.0.1:0",
+    r = run("-m", "ground.store", "--root", str(tmp_path / "g"), "--http", "127.0.0.1:0",
             "--token-file", str(tokens))
     assert r.returncode == 2
     lines = r.stderr.strip().splitlines()
@@ -157,7 +157,7 @@ def test_keygen_writes_private_files_and_never_overwrites(tmp_path):
     tok, ground = tmp_path / "uav1.token", tmp_path / "ground-tokens"
     r = run("-m", "edge.security.keygen", "token", "--vehicle", "uav1", str(tok), "--ground-file", str(ground))
     assert r.returncode == 0 and (ground.stat().st_mode & 0o777) == 0o600
-    from edge.security.receiver import TokenTable
+    from ground.receiver import TokenTable
 
     assert TokenTable.load(str(ground)).identify(tok.read_text().strip()) == "uav1"
     assert tok.read_text().strip() not in r.stdout + r.stderr

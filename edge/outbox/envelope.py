@@ -108,6 +108,11 @@ def decode(blob: bytes) -> Envelope:
     )
 
 
+# Ids and vehicle names become file and directory names on the ground and MQTT topic levels: no
+# separators, wildcards, not "." or "..". The regular-expression form, for schemas and tools.
+NAME_PATTERN = r"^(?!\.+$)[A-Za-z0-9_.-]{1,64}$"
+
+
 def _valid_name(s: str) -> bool:
     # Ids and vehicle names end up in file names and MQTT topics: no separators, wildcards or dots-only.
     return 0 < len(s) <= 64 and s.strip(".") != "" and all(c.isalnum() and c.isascii() or c in "_.-" for c in s)

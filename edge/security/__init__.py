@@ -1,4 +1,4 @@
-"""Link security: secret files, TLS contexts, the ground receiver's checks, MAVLink 2 signing.
+"""Link security: secret files, TLS contexts, MAVLink 2 signing (the ground receiver's checks are in ground.receiver).
 
 See docs/security.md for the threat model and how to set each part up.
 """

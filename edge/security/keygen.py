@@ -18,7 +18,7 @@ import re
 import secrets
 import sys
 
-from .receiver import NAME_PATTERN
+from ..outbox.envelope import NAME_PATTERN
 
 
 def _write_new(path: str, data: str) -> None:

@@ -18,14 +18,12 @@ import threading
 import time
 from typing import Any
 
-from ..token_bucket import TokenBucket
-from .secrets import SecretFileError, read_secret
+from edge.outbox.envelope import NAME_PATTERN
+from edge.security.secrets import SecretFileError, read_secret
+from edge.token_bucket import TokenBucket
 
-__all__ = ["TokenTable", "RateLimiter", "HEADER_SCHEMA", "check_header", "HeaderInvalid", "NAME_PATTERN",
-           "MIN_TOKEN_CHARS"]
+__all__ = ["TokenTable", "RateLimiter", "HEADER_SCHEMA", "check_header", "HeaderInvalid", "MIN_TOKEN_CHARS"]
 
-# Ids and vehicle names become file and directory names on the ground: no separators, not "." or "..".
-NAME_PATTERN = r"^(?!\.+$)[A-Za-z0-9_.-]{1,64}$"
 MIN_TOKEN_CHARS = 32
 _TOKEN_CHARS = re.compile(r"^[\x21-\x7e]+$")  # printable, no spaces: it travels in an HTTP header
 

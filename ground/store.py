@@ -33,13 +33,15 @@ from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
 from typing import Any
 
-from ..durable import is_disk_full, write_atomic
-from ..security.receiver import NAME_PATTERN, HeaderInvalid, RateLimiter, TokenTable, check_header
-from ..security.secrets import SecretFileError
-from ..security.tls import TLSConfigError, server_context
-from . import envelope as env_mod
-from .transports.http import CONTENT_TYPE
-from .transports.mqtt import MQTTSecurity, ack_topic, connect_error, new_client, parse_topic
+from edge.durable import is_disk_full, write_atomic
+from edge.outbox import envelope as env_mod
+from edge.outbox.envelope import NAME_PATTERN
+from edge.outbox.transports.http import CONTENT_TYPE
+from edge.outbox.transports.mqtt import MQTTSecurity, ack_topic, connect_error, new_client, parse_topic
+from edge.security.secrets import SecretFileError
+from edge.security.tls import TLSConfigError, server_context
+
+from .receiver import HeaderInvalid, RateLimiter, TokenTable, check_header
 
 __all__ = ["GroundStore", "GroundHTTPServer", "GroundMQTTSubscriber", "main", "GroundDiskFull", "GroundRefused"]
 
