@@ -14,7 +14,8 @@ import pytest
 
 from edge.outbox import Outbox, OutboxConfig, Uplink, UplinkConfig, make_transport
 from edge.outbox import envelope as env_mod
-from ground.store import GroundHTTPServer, GroundStore
+from ground.http import GroundHTTPServer
+from ground.store import GroundStore
 from edge.outbox.transports import ItemRejected, Transport
 
 from outbox_helpers import MOSQUITTO, Ground, Mosquitto, free_port, ground_db, jpeg, wait_for

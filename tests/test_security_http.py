@@ -15,7 +15,8 @@ import pytest
 
 from edge.outbox import Outbox, OutboxConfig, Uplink, UplinkConfig, make_transport
 from edge.outbox import envelope as env_mod
-from ground.store import GroundHTTPServer, GroundStore
+from ground.http import GroundHTTPServer
+from ground.store import GroundStore
 from edge.outbox.transports.http import CONTENT_TYPE
 from ground.receiver import RateLimiter, TokenTable
 from edge.security.tls import client_context, server_context
@@ -273,7 +274,7 @@ def test_edge_ground_cli_serves_https_with_tokens(tmp_path, pki, token_file):
 
     port = free_port()
     crt, key = pki.server
-    proc = subprocess.Popen([sys.executable, "-m", "ground.store", "--root", str(tmp_path / "g"),
+    proc = subprocess.Popen([sys.executable, "-m", "ground", "--root", str(tmp_path / "g"),
                              "--http", f"127.0.0.1:{port}", "--token-file", str(token_file), "--tls-cert", str(crt),
                              "--tls-key", str(key), "--rate", "50"], cwd=REPO, stdout=subprocess.PIPE,
                             stderr=subprocess.DEVNULL, text=True)

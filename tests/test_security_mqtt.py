@@ -11,7 +11,8 @@ import pytest
 
 from edge.outbox import Outbox, OutboxConfig, Uplink, UplinkConfig, make_transport
 from edge.outbox import envelope as env_mod
-from ground.store import GroundMQTTSubscriber, GroundStore
+from ground.mqtt import GroundMQTTSubscriber
+from ground.store import GroundStore
 from edge.outbox.transports.mqtt import MQTTSecurity, new_client
 
 from outbox_helpers import jpeg, wait_for
@@ -206,7 +207,7 @@ def test_edge_ground_cli_logs_in_over_tls(tmp_path, broker, pki, pwfiles):
 
     from outbox_helpers import REPO
 
-    proc = subprocess.Popen([sys.executable, "-m", "ground.store", "--root", str(tmp_path / "g"),
+    proc = subprocess.Popen([sys.executable, "-m", "ground", "--root", str(tmp_path / "g"),
                              "--mqtt", f"127.0.0.1:{broker.port}", "--client-id", f"ground-cli-{tmp_path.name}",
                              "--mqtt-ca", str(pki.ca), "--mqtt-username", "ground",
                              "--mqtt-password-file", str(pwfiles["ground"])],

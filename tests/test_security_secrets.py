@@ -74,7 +74,7 @@ def test_systemd_credentials_directory_copy_is_preferred(tmp_path, monkeypatch):
 
 def test_edge_ground_refuses_to_start_with_a_readable_token_file(tmp_path):
     tokens = secret_file(tmp_path / "tokens", f"uav1 {'t' * 40}\n", mode=0o644)
-    r = run("-m", "ground.store", "--root", str(tmp_path / "g"), "--http", "127.0.0.1:0",
+    r = run("-m", "ground", "--root", str(tmp_path / "g"), "--http", "127.0.0.1:0",
             "--token-file", str(tokens))
     assert r.returncode == 2
     lines = r.stderr.strip().splitlines()
