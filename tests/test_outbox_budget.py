@@ -13,7 +13,7 @@ import pytest
 from edge.outbox import Outbox, OutboxConfig, RadioConfig, RadioStatusAdapter, Uplink, UplinkConfig
 from edge.outbox import envelope as env_mod
 from edge.token_bucket import TokenBucket
-from edge.outbox.reencode import ReencodeError, fit_to_cap
+from edge.outbox.imaging import ReencodeError, fit_to_cap
 from edge.outbox.transports import Transport
 from edge.outbox.transports.http import HTTPConfig, HTTPTransport
 

@@ -30,6 +30,7 @@ from typing import Any, Iterable, Sequence
 
 from ..durable import TMP_SUFFIX, fsync_dir, is_disk_full, unlink_quiet, write_atomic
 from . import envelope as env_mod
+from .imaging import encode_jpeg
 from .config_dict import from_dict
 
 __all__ = [
@@ -136,21 +137,6 @@ class OutboxStats:
             f" retrying {self.retrying} acked {self.counters.get('acked', 0)}"
             f" evicted {self.counters.get('evicted', 0)} expired {self.counters.get('expired', 0)}"
         )
-
-
-def encode_jpeg(image: Any, quality: int) -> bytes:
-    """BGR uint8 HxWx3 (or HxW) array -> JPEG bytes. cv2 is imported here so the store loads fast."""
-    import cv2
-    import numpy as np
-
-    if not isinstance(image, np.ndarray) or image.dtype != np.uint8 or image.ndim not in (2, 3):
-        raise ValueError("outbox: image must be JPEG bytes or a uint8 HxW / HxWx3 BGR array")
-    if image.ndim == 3 and image.shape[2] not in (1, 3):
-        raise ValueError(f"outbox: image array must have 1 or 3 channels, got shape {image.shape}")
-    ok, buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
-    if not ok:
-        raise ValueError(f"outbox: OpenCV could not JPEG-encode an array of shape {image.shape}")
-    return buf.tobytes()
 
 
 class Outbox:

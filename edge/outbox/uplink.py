@@ -19,7 +19,7 @@ from typing import Any, Callable
 
 from ..token_bucket import TokenBucket
 from .budget import RadioStatusAdapter, scaled_rate
-from .reencode import ReencodeError, fit_to_cap
+from .imaging import ReencodeError, fit_to_cap
 from .store import Outbox, OutboxError
 from .transports import ItemRejected, LinkDown, Transport
 from .config_dict import from_dict

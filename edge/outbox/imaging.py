@@ -1,14 +1,17 @@
-"""Shrink an item to a per-item byte cap: lower JPEG quality first, then downscale.
+"""JPEG for the outbox: encoding a frame at enqueue, and shrinking an item to a per-item byte cap.
 
-The stored item is never changed; the smaller copy is made each time it is sent, and the same
-input gives the same bytes, so a retry sends an identical envelope under the same id.
+Shrinking lowers the JPEG quality first, then downscales. The stored item is never changed; the
+smaller copy is made each time it is sent, and the same input gives the same bytes, so a retry
+sends an identical envelope under the same id.
 """
 
 from __future__ import annotations
 
+from typing import Any
+
 from . import envelope as env_mod
 
-__all__ = ["fit_to_cap", "ReencodeError"]
+__all__ = ["encode_jpeg", "fit_to_cap", "ReencodeError"]
 
 _QUALITIES = (80, 65, 50, 35)
 _SCALE_STEP = 0.75
@@ -17,6 +20,21 @@ _MIN_SIDE = 32  # below this a keyframe is useless to the ground
 
 class ReencodeError(ValueError):
     pass
+
+
+def encode_jpeg(image: Any, quality: int) -> bytes:
+    """BGR uint8 HxWx3 (or HxW) array -> JPEG bytes. cv2 is imported here so the outbox loads fast."""
+    import cv2
+    import numpy as np
+
+    if not isinstance(image, np.ndarray) or image.dtype != np.uint8 or image.ndim not in (2, 3):
+        raise ValueError("outbox: image must be JPEG bytes or a uint8 HxW / HxWx3 BGR array")
+    if image.ndim == 3 and image.shape[2] not in (1, 3):
+        raise ValueError(f"outbox: image array must have 1 or 3 channels, got shape {image.shape}")
+    ok, buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+    if not ok:
+        raise ValueError(f"outbox: OpenCV could not JPEG-encode an array of shape {image.shape}")
+    return buf.tobytes()
 
 
 def fit_to_cap(blob: bytes, cap: int) -> bytes:
