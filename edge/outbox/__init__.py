@@ -14,7 +14,8 @@ Typical use on the drone (the daemon does this)::
 
 from .budget import RadioConfig, RadioStatusAdapter
 from .envelope import Envelope, EnvelopeError
-from .queue import Enqueued, Outbox, OutboxConfig, OutboxCorrupt, OutboxDiskFull, OutboxError, OutboxStats, StoredItem
+from .queue import Outbox
+from .records import Enqueued, OutboxConfig, OutboxCorrupt, OutboxDiskFull, OutboxError, OutboxStats, StoredItem
 from .transports import ItemRejected, LinkDown, Transport, TransportError, make_transport
 from .uplink import Uplink, UplinkConfig, UplinkStats
 

@@ -11,7 +11,8 @@ from dataclasses import asdict
 from typing import Any
 
 from ..tomlfile import read_toml
-from .queue import Outbox, OutboxConfig, OutboxCorrupt, OutboxError
+from .queue import Outbox
+from .records import OutboxConfig, OutboxCorrupt, OutboxError
 from .transports import TRANSPORTS, make_transport
 from .uplink import Uplink, UplinkConfig
 

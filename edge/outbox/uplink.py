@@ -20,7 +20,8 @@ from typing import Any, Callable
 from ..token_bucket import TokenBucket
 from .budget import RadioStatusAdapter, scaled_rate
 from .imaging import ReencodeError, fit_to_cap
-from .queue import Outbox, OutboxError
+from .queue import Outbox
+from .records import OutboxError
 from .transports import ItemRejected, LinkDown, Transport
 from .config_dict import from_dict
 
