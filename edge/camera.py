@@ -39,6 +39,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from edge.worker import Worker
+
 __all__ = ["Camera", "CameraError", "CameraStats", "Frame", "classify_source"]
 
 log = logging.getLogger("edge.camera")
@@ -98,8 +100,11 @@ def classify_source(source: str | int) -> tuple[str, str | int]:
     return "file", s
 
 
-class Camera:
-    """A camera with a reader thread. ``start()``, then ``read()`` frames; ``stop()`` at the end."""
+class Camera(Worker):
+    """A camera with a reader thread (edge.worker). ``start()``, then ``read()`` frames; ``stop()`` at the end."""
+
+    thread_name = "camera-reader"
+    stop_timeout_s = 3.0
 
     def __init__(
         self,
@@ -128,8 +133,7 @@ class Camera:
         self._buf: deque[Frame] = deque()
         self._buf_max = buffer
         self._cond = threading.Condition()
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
+        Worker.__init__(self)
         self._cap: cv2.VideoCapture | None = None
         self._index = 0
         self._t0: float | None = None        # file playback: monotonic time of PTS 0
@@ -206,20 +210,15 @@ class Camera:
 
     # -- reader thread -----------------------------------------------------------------------
 
-    def start(self) -> "Camera":
+    def _open(self) -> None:
         if self._cap is None:
             self.open()
-        self._stop.clear()
-        self._thread = threading.Thread(target=self._run, name="camera-reader", daemon=True)
-        self._thread.start()
-        return self
 
-    def stop(self, timeout: float = 3.0) -> None:
-        self._stop.set()
+    def _wake(self) -> None:
         with self._cond:
             self._cond.notify_all()
-        if self._thread is not None:
-            self._thread.join(timeout)
+
+    def _close(self) -> None:
         if self._cap is not None:
             self._cap.release()
             self._cap = None

@@ -23,7 +23,7 @@ from typing import Callable
 
 from .link import MavlinkLink, mavlink
 from .telemetry import Telemetry
-from .worker import Worker
+from ..worker import Worker
 
 __all__ = ["CameraComponent", "Capture", "quat_multiply"]
 

@@ -6,7 +6,7 @@ from __future__ import annotations
 import time
 
 from .link import mavlink, mavutil
-from .worker import Worker
+from ..worker import Worker
 
 __all__ = ["GroundStation"]
 

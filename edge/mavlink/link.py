@@ -35,6 +35,8 @@ from typing import Callable
 os.environ["MAVLINK20"] = "1"
 from pymavlink import mavutil  # noqa: E402
 
+from ..worker import Worker  # noqa: E402
+
 __all__ = ["MavlinkLink", "MavlinkError", "parse_connection", "LinkStats", "mavlink"]
 
 log = logging.getLogger("edge.mavlink")
@@ -103,7 +105,11 @@ class LinkStats:
 Handler = Callable[[object, float], None]   # (message, t_rx_monotonic)
 
 
-class MavlinkLink:
+class MavlinkLink(Worker):
+    """One connection and its reader thread (edge.worker lifecycle)."""
+
+    thread_name = "mavlink-reader"
+
     def __init__(
         self,
         connection: str,
@@ -121,8 +127,7 @@ class MavlinkLink:
         self.stats = LinkStats()
         self._handlers: dict[str, list[Handler]] = defaultdict(list)
         self._send_lock = threading.Lock()
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
+        Worker.__init__(self)
         self._last_log: dict[str, float] = {}
 
     # -- set-up ------------------------------------------------------------------------------
@@ -146,18 +151,11 @@ class MavlinkLink:
         for fn in self.on_open:
             fn(self.conn)
 
-    def start(self) -> "MavlinkLink":
+    def _open(self) -> None:
         if self.conn is None:
             self.open()
-        self._stop.clear()
-        self._thread = threading.Thread(target=self._run, name="mavlink-reader", daemon=True)
-        self._thread.start()
-        return self
 
-    def stop(self, timeout: float = 2.0) -> None:
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout)
+    def _close(self) -> None:
         if self.conn is not None:
             try:
                 self.conn.close()

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from .link import mavlink, mavutil
-from .worker import Worker
+from ..worker import Worker
 
 __all__ = ["TlogReplayer", "main"]
 
@@ -99,22 +99,14 @@ class TlogReplayer(Worker):
         log_t = self.records[0].ts + (now - self._start_mono) * self.speed
         return int((log_t * 1000.0 + self._boot_minus_log_ms) * 1e6)
 
-    def start(self) -> "TlogReplayer":
+    def _open(self) -> None:
         sysid, compid = self.autopilot
         self.conn = mavutil.mavlink_connection(self.target, source_system=sysid, source_component=compid)
-        return super().start()
 
-    def stop(self) -> None:
-        super().stop()
+    def _close(self) -> None:
         if self.conn is not None:
             self.conn.close()
             self.conn = None
-
-    def wait(self, timeout: float | None = None) -> bool:
-        if self._thread is not None:
-            self._thread.join(timeout)
-            return not self._thread.is_alive()
-        return True
 
     def _answer(self) -> None:
         while True:
@@ -173,7 +165,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"replay: {len(r.records)} messages from system {r.autopilot[0]}, {r.duration_s:.0f} s, to {a.to}")
     r.start()
     try:
-        while not r.wait(0.5):
+        while not r.join(0.5):
             pass
     except KeyboardInterrupt:
         pass

@@ -27,7 +27,7 @@ from typing import Callable
 from ..pose import quat_from_euler
 from .link import MavlinkLink, mavlink
 from .timesync import TimesyncFilter
-from .worker import Worker
+from ..worker import Worker
 
 __all__ = ["Telemetry", "DEFAULT_RATES_HZ"]
 

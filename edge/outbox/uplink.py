@@ -18,6 +18,7 @@ from dataclasses import dataclass
 from typing import Any, Callable
 
 from ..token_bucket import TokenBucket
+from ..worker import Worker
 from .budget import RadioStatusAdapter, scaled_rate
 from .imaging import ReencodeError, fit_to_cap
 from .queue import Outbox
@@ -84,7 +85,12 @@ class UplinkStats:
                 f" ({self.sent_bytes / 1e6:.2f} MB) acked {self.acked} inflight {self.inflight}")
 
 
-class Uplink:
+class Uplink(Worker):
+    """Drains the outbox in its own thread (edge.worker lifecycle), or step by step (``step``, ``drain``)."""
+
+    thread_name = "uplink"
+    stop_timeout_s = 5.0
+
     def __init__(
         self,
         outbox: Outbox,
@@ -106,8 +112,7 @@ class Uplink:
         self._next_expire = 0.0
         self._stats = UplinkStats(rate_bytes_s=self.config.rate_bytes_s)
         self._stats_lock = threading.Lock()
-        self._thread: threading.Thread | None = None
-        self._stop = threading.Event()
+        Worker.__init__(self)
         self._opened = False
 
     # ------------------------------------------------------------------ public
@@ -174,17 +179,10 @@ class Uplink:
                 self._note_error(f"{type(e).__name__}: {e}")
                 stop.wait(1.0)
 
-    def start(self) -> threading.Thread:
-        self._stop.clear()
-        self._thread = threading.Thread(target=self.run, args=(self._stop,), name="uplink", daemon=True)
-        self._thread.start()
-        return self._thread
+    def _run(self) -> None:
+        self.run(self._stop)
 
-    def stop(self, timeout: float = 5.0) -> None:
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout)
-            self._thread = None
+    def _close(self) -> None:
         for i in list(self._inflight):
             self.outbox.unpin(i)
         self._inflight.clear()
