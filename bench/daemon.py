@@ -127,7 +127,7 @@ def run_decode_only(clip: Path, warmup: float) -> dict:
 
 
 def run_daemon(clip: Path, model: Path, work: Path, warmup: float, threads: int, buffer: int) -> dict:
-    from edge.mavlink.replay import TlogReplayer
+    from edge.mavlink.recorded_autopilot import RecordedAutopilot
 
     s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     s.bind(("127.0.0.1", 0))
@@ -154,7 +154,7 @@ log_level = "warning"
     log = open(work / "daemon.log", "w")
     proc = subprocess.Popen([sys.executable, "-m", "edge.daemon", "-c", str(cfg)], cwd=REPO, stdout=log,
                             stderr=subprocess.STDOUT)
-    autopilot = TlogReplayer(SAMPLE_TLOG, f"udpout:127.0.0.1:{port}", loop=True).start()
+    autopilot = RecordedAutopilot(SAMPLE_TLOG, f"udpout:127.0.0.1:{port}", loop=True).start()
     w = CpuWindow(proc.pid)
     status = {}
     try:

@@ -1,7 +1,7 @@
 """edge-daemon: config validation, sd_notify, journald prefixes, and the end-to-end run.
 
 End to end: the daemon runs as a subprocess on the shared text video (its camera) while the real
-shared flight log is replayed over UDP loopback by a test autopilot (edge.mavlink.replay) and a
+shared flight log is replayed over UDP loopback by a test autopilot (edge.mavlink.recorded_autopilot) and a
 test ground station listens. Keyframes must land in the outbox with poses, the ground station
 must receive CAMERA_IMAGE_CAPTURED, READY/WATCHDOG/STATUS must reach a fake $NOTIFY_SOCKET, the
 status must be right, SIGHUP must reload, and SIGTERM must end it cleanly.
@@ -198,7 +198,7 @@ def test_end_to_end_video_and_replayed_flight(tmp_path, model_path):
         pytest.skip(f"shared data not present ({VIDEO.name}, {TLOG.name})")
     from edge.mavlink import mavlink
     from edge.mavlink.ground_station import GroundStation
-    from edge.mavlink.replay import TlogReplayer
+    from edge.mavlink.recorded_autopilot import RecordedAutopilot
     from edge.outbox import Outbox, OutboxConfig
 
     port = _free_udp_port()
@@ -229,7 +229,7 @@ threads = 1
                                 stdout=log_file, stderr=subprocess.STDOUT)
     env_watchdog_pid = proc.pid  # noqa: F841  (WATCHDOG_PID unset: the interval applies to the child)
     # Test autopilot: the real flight, airborne part (from 490 s), over UDP loopback.
-    autopilot = TlogReplayer(TLOG, f"udpout:127.0.0.1:{port}", start_s=490, duration_s=60).start()
+    autopilot = RecordedAutopilot(TLOG, f"udpout:127.0.0.1:{port}", start_s=490, duration_s=60).start()
     # Test ground station: records what the camera component (100) sends.
     gs = GroundStation(f"udpout:127.0.0.1:{port}", hello_s=0.5).start()
 

@@ -33,7 +33,7 @@ def _free_udp_port() -> int:
 def run_demo(model: Path, out: Path, seconds: float | None = None, video: Path = SAMPLE_VIDEO,
              tlog: Path = SAMPLE_TLOG) -> int:
     from edge.mavlink.ground_station import GroundStation
-    from edge.mavlink.replay import TlogReplayer
+    from edge.mavlink.recorded_autopilot import RecordedAutopilot
     from edge.outbox import Outbox, OutboxConfig
     from edge.outbox.envelope import decode
 
@@ -61,7 +61,7 @@ vehicle = "demo"
 [service]
 status_file = "{out / 'status.json'}"
 """)
-    autopilot = TlogReplayer(tlog, f"udpout:127.0.0.1:{port}", loop=True).start()
+    autopilot = RecordedAutopilot(tlog, f"udpout:127.0.0.1:{port}", loop=True).start()
     gs = GroundStation(f"udpout:127.0.0.1:{port}").start()
     print(f"demo: camera {video.name}, autopilot replaying {tlog.name} on udp {port}, config {cfg}")
     env = {k: v for k, v in os.environ.items() if k not in ("NOTIFY_SOCKET", "WATCHDOG_USEC", "WATCHDOG_PID")}

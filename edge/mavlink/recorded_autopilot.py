@@ -1,4 +1,6 @@
-"""Replay a recorded flight (.tlog) as a live autopilot on a MAVLink link — no hardware needed.
+"""A recorded flight (.tlog) played back as a live autopilot on a MAVLink link — no hardware needed.
+
+(Not to be confused with ``edge-replay``, which runs keyframe selection offline on recorded video.)
 
 The vehicle's messages are re-sent byte for byte at their recorded pace (scaled by ``speed``).
 Like a real autopilot it answers TIMESYNC requests from a boot clock consistent with the
@@ -6,7 +8,7 @@ replayed ``time_boot_ms`` (fitted from the log: boot ms ≈ log time − constan
 companion's clock sync and pose interpolation work exactly as in flight. It cannot change a
 recorded stream's rate, so SET_MESSAGE_INTERVAL is answered MAV_RESULT_UNSUPPORTED, truthfully.
 
-    python -m edge.mavlink.replay edge/samples/flight_slice.tlog --to udpout:127.0.0.1:14550
+    python -m edge.mavlink.recorded_autopilot edge/samples/flight_slice.tlog --to udpout:127.0.0.1:14550
 """
 
 from __future__ import annotations
@@ -22,9 +24,9 @@ from pathlib import Path
 from .link import mavlink, mavutil
 from ..worker import Worker
 
-__all__ = ["TlogReplayer", "main"]
+__all__ = ["RecordedAutopilot", "main"]
 
-log = logging.getLogger("edge.mavlink.replay")
+log = logging.getLogger("edge.mavlink.recorded_autopilot")
 
 
 @dataclass
@@ -33,16 +35,16 @@ class _Record:
     buf: bytes
 
 
-class TlogReplayer(Worker):
-    thread_name = "tlog-replay"
+class RecordedAutopilot(Worker):
+    thread_name = "recorded-autopilot"
 
     def __init__(self, path: str | Path, target: str = "udpout:127.0.0.1:14550", *, speed: float = 1.0,
                  loop: bool = False, start_s: float = 0.0, duration_s: float | None = None):
         if speed <= 0:
-            raise ValueError("replay: speed must be > 0")
+            raise ValueError("recorded autopilot: speed must be > 0")
         self.path = Path(path)
         if not self.path.is_file():
-            raise FileNotFoundError(f"replay: no such flight log {self.path}")
+            raise FileNotFoundError(f"recorded autopilot: no such flight log {self.path}")
         self.target = target
         self.speed = speed
         self.loop = loop
@@ -73,7 +75,7 @@ class TlogReplayer(Worker):
                 self.autopilot = (m.get_srcSystem(), m.get_srcComponent())
         c.close()
         if self.autopilot is None:
-            raise ValueError(f"replay: {self.path} has no autopilot HEARTBEAT")
+            raise ValueError(f"recorded autopilot: {self.path} has no autopilot HEARTBEAT")
         sysid = self.autopilot[0]
         diffs = []
         t_first = msgs[0]._timestamp
@@ -86,7 +88,7 @@ class TlogReplayer(Worker):
             if (m.get_srcSystem(), m.get_srcComponent()) == self.autopilot and hasattr(m, "time_boot_ms"):
                 diffs.append(m.time_boot_ms - m._timestamp * 1000.0)
         if not self.records or not diffs:
-            raise ValueError(f"replay: {self.path} has no timed messages from the autopilot")
+            raise ValueError(f"recorded autopilot: {self.path} has no timed messages from the autopilot")
         self._boot_minus_log_ms = statistics.median(diffs)
 
     @property
@@ -149,20 +151,20 @@ class TlogReplayer(Worker):
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m edge.mavlink.replay", description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m edge.mavlink.recorded_autopilot", description=__doc__.split("\n\n")[0])
     ap.add_argument("tlog")
     ap.add_argument("--to", default="udpout:127.0.0.1:14550", help="MAVLink connection string to send to")
     ap.add_argument("--speed", type=float, default=1.0)
     ap.add_argument("--loop", action="store_true")
     ap.add_argument("--start", type=float, default=0.0, help="skip this many seconds of the log")
-    ap.add_argument("--duration", type=float, help="replay only this many seconds")
+    ap.add_argument("--duration", type=float, help="play only this many seconds")
     a = ap.parse_args(argv)
     try:
-        r = TlogReplayer(a.tlog, a.to, speed=a.speed, loop=a.loop, start_s=a.start, duration_s=a.duration)
+        r = RecordedAutopilot(a.tlog, a.to, speed=a.speed, loop=a.loop, start_s=a.start, duration_s=a.duration)
     except (OSError, ValueError) as e:
-        print(f"replay: {e}", file=sys.stderr)
+        print(f"recorded autopilot: {e}", file=sys.stderr)
         return 1
-    print(f"replay: {len(r.records)} messages from system {r.autopilot[0]}, {r.duration_s:.0f} s, to {a.to}")
+    print(f"recorded autopilot: {len(r.records)} messages from system {r.autopilot[0]}, {r.duration_s:.0f} s, to {a.to}")
     r.start()
     try:
         while not r.join(0.5):
@@ -170,7 +172,7 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         pass
     r.stop()
-    print(f"replay: sent {r.sent}, answered {r.timesync_answers} TIMESYNC")
+    print(f"recorded autopilot: sent {r.sent}, answered {r.timesync_answers} TIMESYNC")
     return 0
 
 
