@@ -23,7 +23,7 @@ from pathlib import Path
 
 import pytest
 
-from edge.daemon.config import ConfigError, load_config, parse_config
+from edge.daemon.config import ConfigError, load_config, parse_config, preflight
 from edge.daemon.logs import setup_logging
 from edge.sdnotify import Notifier, watchdog_interval
 
@@ -66,15 +66,15 @@ def _write(tmp_path: Path, text: str) -> Path:
 
 
 def test_defaults_run_without_a_file():
-    cfg = parse_config({}, check_files=False)
-    assert Path(cfg.camera["source"]).is_file()  # the built-in sample video ships with the package
-    assert cfg.mavlink["connection"] == "udpin:0.0.0.0:14550" and cfg.mavlink["rates"]
-    assert cfg.service["stop_timeout_s"] == 20.0
+    cfg = parse_config({})
+    assert Path(cfg.camera.source).is_file()  # the built-in sample video ships with the package
+    assert cfg.mavlink.connection == "udpin:0.0.0.0:14550" and cfg.mavlink.rates
+    assert cfg.service.stop_timeout_s == 20.0
     # The daemon's default selection is the selector's (edge-replay runs the same one).
     from edge.keyframes import SelectorConfig
 
-    assert cfg.selection["brightness"] == SelectorConfig().brightness == "exposure"
-    assert cfg.selection["new_content_only"] == SelectorConfig().new_content_only
+    assert cfg.selection.brightness == SelectorConfig().brightness == "exposure"
+    assert cfg.selection.new_content_only == SelectorConfig().new_content_only
 
 
 @pytest.mark.parametrize("text, message", [
@@ -86,22 +86,32 @@ def test_defaults_run_without_a_file():
     ("[mavlink.rates]\nATTITUDE_QUAT = 10\n", "unknown message 'ATTITUDE_QUAT'"),
     ("[selection]\nmode = 'best'\n", "[selection] mode must be one of base, quality, semantic, full"),
     ("[selection]\nbrightness = 'contrast'\n", "[selection] brightness must be one of eq3, exposure"),
-    ("[service]\ncpus = [999]\n", "cpus [999] do not exist"),
     ("[outbox]\nmax_bytes = -1\n", "[outbox] outbox.max_bytes"),
     ("[camera]\nsource = 3\nrate = 'fast'\n", "only for video files"),
     ("[camera\n", "not valid TOML"),
 ])
 def test_config_errors_are_one_line_and_name_the_key(tmp_path, text, message):
     with pytest.raises(ConfigError) as e:
-        load_config(_write(tmp_path, text), check_files=False)
+        load_config(_write(tmp_path, text))
     assert message in str(e.value) and "\n" not in str(e.value)
     assert str(tmp_path / "daemon.toml") in str(e.value)
 
 
-def test_missing_model_is_an_error(tmp_path):
-    p = _write(tmp_path, f"[model]\npath = '{tmp_path / 'nope.onnx'}'\n")
-    with pytest.raises(ConfigError, match="nope.onnx does not exist"):
-        load_config(p)
+@pytest.mark.parametrize("text, message", [
+    ("[model]\npath = '{tmp}/nope.onnx'\n", "nope.onnx does not exist"),
+    ("[camera]\nsource = '{tmp}/nope.mp4'\n", "[camera] source {tmp}/nope.mp4 does not exist"),
+    ("[service]\ncpus = [999]\n", "cpus [999] do not exist"),
+    ("[service]\nprofile = 'no-such-board'\n", "[service] profile: unknown target 'no-such-board'"),
+])
+def test_preflight_checks_what_parsing_does_not_touch(tmp_path, text, message):
+    """Parsing is pure (`edge-daemon status` needs nothing else); the pre-flight finds these."""
+    (tmp_path / "m.onnx").write_bytes(b"not loaded by the pre-flight")
+    if "[model]" not in text:
+        text = "[model]\npath = '{tmp}/m.onnx'\n" + text
+    cfg = load_config(_write(tmp_path, text.format(tmp=tmp_path)))
+    with pytest.raises(ConfigError) as e:
+        preflight(cfg)
+    assert message.format(tmp=tmp_path) in str(e.value) and "\n" not in str(e.value)
 
 
 def test_check_config_cli(tmp_path, model_path):
@@ -328,10 +338,10 @@ def test_threads_and_pinning_come_from_the_profile(tmp_path):
     from edge.daemon.pipeline import Daemon
 
     allowed = sorted(os.sched_getaffinity(0))
-    d = Daemon(parse_config({"service": {"profile": "rpi5"}}, check_files=False))
+    d = Daemon(parse_config({"service": {"profile": "rpi5"}}))
     assert d.threads == 2 and d.profile_name == "rpi5"  # edge/targets/rpi5.toml: threads = 2
     assert d.cpus == allowed[-2:]
-    d = Daemon(parse_config({"service": {"threads": 1, "cpus": [allowed[0]]}}, check_files=False))
+    d = Daemon(parse_config({"service": {"threads": 1, "cpus": [allowed[0]]}}))
     assert d.threads == 1 and d.cpus == [allowed[0]]
     seen = []
 
@@ -366,14 +376,14 @@ def test_auto_buffer_grows_on_drops_up_to_the_cap_and_a_fixed_one_never():
             self.buffer = 10
             self.stats = type("Stats", (), {"dropped": 3})()
 
-    d = Daemon(parse_config({}, check_files=False))
+    d = Daemon(parse_config({}))
     d.camera, d._buffer_cap = Cam(), 20
     sizes = []
     for _ in range(3):
         d._grow_buffer()
         sizes.append(d.camera.buffer)
     assert sizes == [15, 20, 20]
-    fixed = Daemon(parse_config({"camera": {"buffer": 10}}, check_files=False))
+    fixed = Daemon(parse_config({"camera": {"buffer": 10}}))
     fixed.camera, fixed._buffer_cap = Cam(), 20
     fixed._grow_buffer()
     assert fixed.camera.buffer == 10
@@ -428,7 +438,7 @@ def test_inference_threads_are_pinned(model_path):
     from edge.daemon.pipeline import Daemon
 
     d = Daemon(parse_config({"model": {"path": str(model_path)},
-                             "service": {"threads": 2, "cpus": [allowed[-1]]}}, check_files=False))
+                             "service": {"threads": 2, "cpus": [allowed[-1]]}}))
     before = set(_task_cpus())
     seg = d._load_segmenter(d.config.model)
     new = {tid: cpus for tid, cpus in _task_cpus().items() if tid not in before}

@@ -35,7 +35,7 @@ def test_watchdog_only_while_frames_flow(tmp_path, monkeypatch):
         "mavlink": {"enabled": False},
         "outbox": {"root": str(tmp_path / "outbox")},
         "service": {"status_file": str(tmp_path / "status.json"), "stall_s": 1.0},
-    }, check_files=False)
+    })
     monkeypatch.setenv("WATCHDOG_USEC", "400000")  # ping every 0.2 s
     monkeypatch.delenv("WATCHDOG_PID", raising=False)
     fake = NotifySocket()

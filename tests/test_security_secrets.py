@@ -126,19 +126,19 @@ def test_daemon_refuses_a_readable_uplink_password_but_status_does_not_need_it(t
     assert r.returncode == 1 and "[uplink]" in r.stderr and f"chmod 600 {pw}" in r.stderr, r.stderr
     from edge.daemon.config import load_config
 
-    load_config(conf, check_files=False)  # `edge-daemon status` reads no secrets
+    load_config(conf)  # `edge-daemon status` reads no secrets
 
 
 def test_daemon_config_signing_keys_are_validated(tmp_path):
-    from edge.daemon.config import ConfigError, load_config
+    from edge.daemon.config import ConfigError, load_config, preflight
 
     with pytest.raises(ConfigError, match="signing_allow_unsigned: unknown message 'NOT_A_MESSAGE'"):
-        load_config(_daemon_config(tmp_path, 'signing_allow_unsigned = ["NOT_A_MESSAGE"]'), check_files=False)
+        load_config(_daemon_config(tmp_path, 'signing_allow_unsigned = ["NOT_A_MESSAGE"]'))
     with pytest.raises(ConfigError, match=r"signing_link_id must be in 0..255"):
-        load_config(_daemon_config(tmp_path, "signing_link_id = 300"), check_files=False)
+        load_config(_daemon_config(tmp_path, "signing_link_id = 300"))
     bad = secret_file(tmp_path / "k", "not a key")
     with pytest.raises(ConfigError, match="expected 64 hex characters"):
-        load_config(_daemon_config(tmp_path, f'signing_key_file = "{bad}"'))
+        preflight(load_config(_daemon_config(tmp_path, f'signing_key_file = "{bad}"')))
 
 
 def test_keygen_writes_private_files_and_never_overwrites(tmp_path):

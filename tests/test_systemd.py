@@ -16,7 +16,9 @@ try:
 except ModuleNotFoundError:  # Python 3.10
     import tomli as tomllib
 
-from edge.daemon.config import SCHEMA, load_config
+from dataclasses import fields
+
+from edge.daemon.config import SECTIONS, ServiceSection, load_config
 
 REPO = Path(__file__).resolve().parents[1]
 UNIT = REPO / "systemd" / "edge-daemon.service"
@@ -64,7 +66,7 @@ def test_unit_has_the_required_settings():
     assert "PrivateDevices" not in k  # would hide /dev/video* and serial ports
     # The daemon's stop timeout must fit inside the unit's.
     stop = float(re.match(r"(\d+)s", k["TimeoutStopSec"][0]).group(1))
-    assert SCHEMA["service"]["stop_timeout_s"][1] < stop
+    assert ServiceSection().stop_timeout_s < stop
 
 
 def test_verify_prints_nothing(unit_copy):
@@ -95,12 +97,13 @@ def test_security_exposure_at_most_2_5(unit_copy):
 
 
 def test_example_config_is_valid_and_shows_every_key():
-    cfg = load_config(EXAMPLE, check_files=False)
-    assert cfg.camera["source"] == "/dev/video0"
+    cfg = load_config(EXAMPLE)
+    assert cfg.camera.source == "/dev/video0"
     data = tomllib.loads(EXAMPLE.read_text())
-    for section, keys in SCHEMA.items():
+    for section, cls in SECTIONS.items():
         if section in ("outbox", "uplink"):
             continue
+        keys = [f.name for f in fields(cls)]
         shown = set(data.get(section, {}))
         missing = set(keys) - shown
         assert not missing, f"[{section}] example lacks {sorted(missing)}"

@@ -17,7 +17,7 @@ import sys
 import time
 from pathlib import Path
 
-from edge.daemon.config import ConfigError, load_config
+from edge.daemon.config import ConfigError, load_config, preflight
 
 log = logging.getLogger("edge.daemon")
 
@@ -26,15 +26,15 @@ def _summary(cfg) -> str:
     c, m, s = cfg.camera, cfg.mavlink, cfg.service
     lines = [
         f"config {cfg.source}: OK",
-        f"  camera    {c['source']} (rate {c['rate']}{', loop' if c['loop'] else ''}, buffer {c['buffer']})",
-        f"  model     {cfg.model['path']} (class {cfg.model['target_class']!r})",
-        f"  selection mode {cfg.selection['mode']}, trigger {cfg.selection['trigger']}, "
-        f"window {cfg.selection['max_window']}",
-        f"  mavlink   {m['connection'] if m['enabled'] else 'off'} as {m['system_id']}/{m['component_id']}, "
-        f"rates {', '.join(f'{k} {v:g} Hz' for k, v in m['rates'].items())}",
-        f"  outbox    {cfg.outbox['root']}; uplink {cfg.uplink['transport'] or 'none'}",
-        f"  service   profile {s['profile'] or '-'}, threads {s['threads'] or 'auto'}, "
-        f"cpus {s['cpus'] or 'auto'}, status {s['status_file']}",
+        f"  camera    {c.source} (rate {c.rate}{', loop' if c.loop else ''}, buffer {c.buffer})",
+        f"  model     {cfg.model.path} (class {cfg.model.target_class!r})",
+        f"  selection mode {cfg.selection.mode}, trigger {cfg.selection.trigger}, "
+        f"window {cfg.selection.max_window}",
+        f"  mavlink   {m.connection if m.enabled else 'off'} as {m.system_id}/{m.component_id}, "
+        f"rates {', '.join(f'{k} {v:g} Hz' for k, v in m.rates.items())}",
+        f"  outbox    {cfg.outbox.root}; uplink {cfg.uplink.transport or 'none'}",
+        f"  service   profile {s.profile or '-'}, threads {s.threads or 'auto'}, "
+        f"cpus {s.cpus or 'auto'}, status {s.status_file}",
     ]
     return "\n".join(lines)
 
@@ -113,12 +113,14 @@ def main(argv: list[str] | None = None) -> int:
     if a.command == "status" and a.status_file:
         return show_status(Path(a.status_file), a.json)
     try:
-        cfg = load_config(a.config, check_files=a.command != "status")
+        cfg = load_config(a.config)
+        if a.command != "status":  # `status` reads the status file only: no model, device or secret
+            preflight(cfg)
     except ConfigError as e:
         print(f"edge-daemon: {e}", file=sys.stderr)
         return 1
     if a.command == "status":
-        return show_status(Path(cfg.service["status_file"]), a.json)
+        return show_status(Path(cfg.service.status_file), a.json)
     if a.check_config:
         print(_summary(cfg))
         return 0
@@ -126,7 +128,7 @@ def main(argv: list[str] | None = None) -> int:
     from edge.daemon.logs import setup_logging
     from edge.daemon.pipeline import Daemon, DaemonError
 
-    setup_logging(cfg.service["log_level"])
+    setup_logging(cfg.service.log_level)
     daemon = Daemon(cfg, config_path=a.config or (cfg.source if cfg.source != "<defaults>" else None))
     daemon.install_signal_handlers()
     try:

@@ -34,11 +34,11 @@ import queue
 import signal
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, fields, replace
 from pathlib import Path
 
 from edge.camera import Camera, CameraError
-from edge.daemon.config import ConfigError, DaemonConfig, load_config
+from edge.daemon.config import ConfigError, DaemonConfig, load_config, preflight
 from edge.durable import write_atomic
 from edge.sdnotify import Notifier, watchdog_interval
 
@@ -75,7 +75,7 @@ class Daemon:
         self._stop = threading.Event()          # stop everything (signal or end of input)
         self._reload = threading.Event()
         self._pending_selector = None           # swapped in by the selector thread (SIGHUP)
-        self._kf_queue: queue.Queue = queue.Queue(maxsize=config.service["keyframe_queue"])
+        self._kf_queue: queue.Queue = queue.Queue(maxsize=config.service.keyframe_queue)
         self._last_frame_mono = 0.0
         self._fps_times: list[float] = []
         self._threads: list[threading.Thread] = []
@@ -97,16 +97,16 @@ class Daemon:
 
     def _threads_and_cpus(self) -> tuple[int, list[int], str]:
         svc = self.config.service
-        threads, name = svc["threads"], ""
-        if svc["profile"]:
+        threads, name = svc.threads, ""
+        if svc.profile:
             from edge.target import load_target  # validated at config load
 
-            target = load_target(svc["profile"])
+            target = load_target(svc.profile)
             name = target.name
             threads = threads or target.threads
         threads = threads or 2
         allowed = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
-        cpus = list(svc["cpus"]) or allowed[-threads:]
+        cpus = list(svc.cpus) or allowed[-threads:]
         return threads, cpus, name
 
     def _pin_current_thread(self) -> None:
@@ -124,60 +124,54 @@ class Daemon:
         saved = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
         self._pin_current_thread()
         try:
-            return Segmenter(model_cfg["path"], intra_op_threads=self.threads, inter_op_threads=1,
-                             spinning=False, target_class=model_cfg["target_class"])
+            return Segmenter(model_cfg.path, intra_op_threads=self.threads, inter_op_threads=1,
+                             spinning=False, target_class=model_cfg.target_class)
         except SegmenterError as e:
             raise DaemonError(str(e)) from None
         finally:
             if saved is not None:
                 os.sched_setaffinity(0, saved)
 
-    def _build_selector(self, sel: dict, segmenter, fps: float):
-        from edge.keyframes import KeyframeSelector, PoseTriggerConfig, SelectorConfig, VisualTriggerConfig
+    def _build_selector(self, sel, segmenter, fps: float):
+        from edge.keyframes import KeyframeSelector
 
-        cfg = SelectorConfig(
-            mode=sel["mode"], trigger=sel["trigger"], fps=sel["fps"] or fps or 25.0,
-            visual=VisualTriggerConfig(max_frames=None),
-            pose=PoseTriggerConfig(t_min=sel["t_min"], r_min=sel["r_min"], min_interval_s=sel["min_interval_s"]),
-            visual_fallback=True, max_window=sel["max_window"], track_width=sel["track_width"],
-            new_content_only=sel["new_content_only"], brightness=sel["brightness"],
-        )
         try:
-            return KeyframeSelector(cfg, segmenter if sel["mode"] in ("semantic", "full") else None, profile=False)
+            return KeyframeSelector(sel.selector_config(fps), segmenter if sel.mode in ("semantic", "full") else None,
+                                    profile=False)
         except ValueError as e:
             raise DaemonError(f"selection: {e}") from None
 
     def setup(self) -> None:
         cfg = self.config
         self.notifier.extend_timeout(60)  # model load and device open can be slow on a cold board
-        if cfg.selection["mode"] in ("semantic", "full"):
+        if cfg.selection.mode in ("semantic", "full"):
             self.segmenter = self._load_segmenter(cfg.model)
-            log.info("daemon: model %s (%s, %dx%d), %d threads on CPUs %s%s", cfg.model["path"],
+            log.info("daemon: model %s (%s, %dx%d), %d threads on CPUs %s%s", cfg.model.path,
                      self.segmenter.info.precision, *self.segmenter.input_size, self.threads, self.cpus,
                      f", profile {self.profile_name}" if self.profile_name else "")
-        from edge.outbox import Outbox, OutboxConfig, OutboxError
+        from edge.outbox import Outbox, OutboxError
 
         try:
-            self.outbox = Outbox(OutboxConfig.from_dict(cfg.outbox))
+            self.outbox = Outbox(cfg.outbox)
         except (OutboxError, ValueError) as e:
             raise DaemonError(str(e)) from None
-        if cfg.uplink["transport"]:
-            from edge.outbox import Uplink, UplinkConfig, make_transport
+        if cfg.uplink.transport:
+            from edge.outbox import Uplink, make_transport
 
-            self.uplink = Uplink(self.outbox, make_transport(cfg.uplink["transport"], cfg.uplink["settings"]),
-                                 UplinkConfig.from_dict(cfg.uplink["config"]))
+            self.uplink = Uplink(self.outbox, make_transport(cfg.uplink.transport, cfg.uplink.settings),
+                                 cfg.uplink.config)
         c = cfg.camera
         try:
-            self.camera = Camera(c["source"], rate=c["rate"], loop=c["loop"], buffer=c["buffer"] or 8,
-                                 width=c["width"], height=c["height"], fps=c["fps"], backoff_max_s=c["backoff_max_s"])
+            self.camera = Camera(c.source, rate=c.rate, loop=c.loop, buffer=c.buffer or 8,
+                                 width=c.width, height=c.height, fps=c.fps, backoff_max_s=c.backoff_max_s)
             self.camera.open()
         except CameraError as e:
             raise DaemonError(str(e)) from None
         self.selector = self._build_selector(cfg.selection, self.segmenter, self.camera.native_fps)
         w, h = self.camera.frame_size
         self._buffer_cap = max(8, _AUTO_BUFFER_MAX_BYTES // max(1, (w or 1280) * (h or 720) * 3))
-        self.camera.buffer = c["buffer"] or self._auto_buffer()
-        if cfg.mavlink["enabled"]:
+        self.camera.buffer = c.buffer or self._auto_buffer()
+        if cfg.mavlink.enabled:
             self._setup_mavlink()
 
     def _auto_buffer(self) -> int:
@@ -188,14 +182,14 @@ class Daemon:
         camera's size — which also warms ONNX Runtime up — and the buffer sized for 1.5× the
         frames arriving meanwhile, plus 4.
         """
-        fps = self.config.selection["fps"] or self.camera.native_fps or self.camera.fps_request or 30.0
+        fps = self.config.selection.fps or self.camera.native_fps or self.camera.fps_request or 30.0
         if self.segmenter is None:
             return 8
         import numpy as np
 
         w, h = self.camera.frame_size
         w, h = (w, h) if w and h else (self.camera.width or 1280, self.camera.height or 720)
-        q = -(-self.config.selection["max_window"] // 3)
+        q = -(-self.config.selection.max_window // 3)
         frames = [np.full((h, w, 3), 127, np.uint8)] * q
         self.segmenter.run(self.segmenter.prepare(frames[:1]))  # first call allocates: not timed
         t0 = time.perf_counter()
@@ -217,7 +211,7 @@ class Daemon:
         """Auto buffer only: the camera dropped frames (a model call ran longer than at start,
         e.g. the CPU got busier), so give it room for half as many again, up to the cap."""
         cam = self.camera
-        if self.config.camera["buffer"] or cam.buffer >= self._buffer_cap:
+        if self.config.camera.buffer or cam.buffer >= self._buffer_cap:
             return
         new = min(self._buffer_cap, max(cam.buffer + 4, int(cam.buffer * 1.5)))
         cam.buffer = new
@@ -234,16 +228,16 @@ class Daemon:
 
             # Signing (docs/security.md) is set up on open, before the first byte is sent.
             self.signing = MavlinkSigning.from_config(m)
-            self.link = MavlinkLink(m["connection"], baud=m["baud"], source_system=m["system_id"],
-                                    source_component=m["component_id"],
+            self.link = MavlinkLink(m.connection, baud=m.baud, source_system=m.system_id,
+                                    source_component=m.component_id,
                                     on_open=[self.signing.setup] if self.signing else [])
             self.link.open()
         except (MavlinkError, ValueError) as e:
             raise DaemonError(str(e)) from None
         self.pose_buffer = PoseBuffer(maxlen=4096, max_gap_s=1.0)
-        self.telemetry = Telemetry(self.link, rates_hz=m["rates"], timesync_hz=m["timesync_hz"],
-                                   timeout_s=m["telemetry_timeout_s"],
-                                   timesync=TimesyncFilter(max_rtt_ns=int(m["timesync_max_rtt_ms"] * 1e6)))
+        self.telemetry = Telemetry(self.link, rates_hz=m.rates, timesync_hz=m.timesync_hz,
+                                   timeout_s=m.telemetry_timeout_s,
+                                   timesync=TimesyncFilter(max_rtt_ns=int(m.timesync_max_rtt_ms * 1e6)))
         pb = self.pose_buffer
         self.telemetry.on_attitude.append(lambda t, q: t is not None and pb.add_quaternion(t, q))
         self.telemetry.on_position.append(
@@ -254,9 +248,9 @@ class Daemon:
         from edge.pose import quat_from_euler
 
         frame = self.camera.frame_size
-        roll, pitch, yaw = (math.radians(a) for a in self.config.camera["mount_rpy_deg"])
+        roll, pitch, yaw = (math.radians(a) for a in self.config.camera.mount_rpy_deg)
         self.camera_component = CameraComponent(
-            self.link, self.telemetry, healthy=self.healthy, heartbeat_hz=m["heartbeat_hz"],
+            self.link, self.telemetry, healthy=self.healthy, heartbeat_hz=m.heartbeat_hz,
             next_index=self.outbox.stats().counters.get("enqueued", 0), resolution=frame,
             mount_q=tuple(quat_from_euler(roll, pitch, yaw)))
 
@@ -264,7 +258,7 @@ class Daemon:
 
     def frames_flowing(self, now: float | None = None) -> bool:
         now = time.monotonic() if now is None else now
-        return self._last_frame_mono > 0 and now - self._last_frame_mono <= self.config.service["stall_s"]
+        return self._last_frame_mono > 0 and now - self._last_frame_mono <= self.config.service.stall_s
 
     def healthy(self) -> bool:
         return self._worker_error is None and self.frames_flowing() \
@@ -304,7 +298,7 @@ class Daemon:
             "stored": self.counters.stored,
             "store_failed": self.counters.store_failed,
             "keyframe_queue": self._kf_queue.qsize(),
-            "camera": {"source": str(self.config.camera["source"]), "kind": self.camera.kind if self.camera else "",
+            "camera": {"source": str(self.config.camera.source), "kind": self.camera.kind if self.camera else "",
                        "connected": cam.connected if cam else False, "captured": cam.captured if cam else 0,
                        "dropped": cam.dropped if cam else 0, "reconnects": cam.reconnects if cam else 0,
                        "ended": cam.ended if cam else False, "last_error": cam.last_error if cam else ""},
@@ -339,7 +333,7 @@ class Daemon:
     def _publish_status(self) -> None:
         s = self.status()
         self.notifier.status(self.status_line(s))
-        path = Path(self.config.service["status_file"])
+        path = Path(self.config.service.status_file)
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
             # 0644: `edge-daemon status` is for any local user; the unit's UMask=0027 would hide it
@@ -440,6 +434,7 @@ class Daemon:
             return
         try:
             new = load_config(self.config_path)
+            preflight(new)
         except ConfigError as e:
             log.error("daemon: reload refused, keeping the running config: %s", e)
             self.notifier.ready()
@@ -447,7 +442,8 @@ class Daemon:
         old = self.config
         needs_restart = [n for n in ("camera", "mavlink", "outbox", "uplink")
                          if getattr(new, n) != getattr(old, n)]
-        svc_changed = [k for k in new.service if k != "log_level" and new.service[k] != old.service[k]]
+        svc_changed = [f.name for f in fields(new.service)
+                       if f.name != "log_level" and getattr(new.service, f.name) != getattr(old.service, f.name)]
         if svc_changed:
             needs_restart.append("service (" + ", ".join(svc_changed) + ")")
         if needs_restart:
@@ -455,17 +451,17 @@ class Daemon:
                         "keeping the running values there", "], [".join(needs_restart))
         try:
             if new.model != old.model or new.selection != old.selection:
-                seg = self._load_segmenter(new.model) if new.selection["mode"] in ("semantic", "full") else None
+                seg = self._load_segmenter(new.model) if new.selection.mode in ("semantic", "full") else None
                 sel = self._build_selector(new.selection, seg, self.camera.native_fps)
                 self.segmenter = seg or self.segmenter
                 self._pending_selector = sel
-                old.model, old.selection = new.model, new.selection
-                log.info("daemon: reload: selection %s with model %s", new.selection["mode"], new.model["path"])
+                self.config = old = replace(old, model=new.model, selection=new.selection)
+                log.info("daemon: reload: selection %s with model %s", new.selection.mode, new.model.path)
         except DaemonError as e:
             log.error("daemon: reload refused, keeping the running model and selection: %s", e)
-        if new.service["log_level"] != old.service["log_level"]:
-            logging.getLogger().setLevel(new.service["log_level"].upper())
-            old.service["log_level"] = new.service["log_level"]
+        if new.service.log_level != old.service.log_level:
+            logging.getLogger().setLevel(new.service.log_level.upper())
+            self.config = replace(old, service=replace(old.service, log_level=new.service.log_level))
         self.counters.reloads += 1
         self.notifier.ready()
 
@@ -505,8 +501,8 @@ class Daemon:
             if not ready and self.counters.frames > 0:
                 ready = True
                 self.state = "running"
-                log.info("daemon: running (%s camera %s, mavlink %s)", self.camera.kind, cfg.camera["source"],
-                         cfg.mavlink["connection"] if self.link else "off")
+                log.info("daemon: running (%s camera %s, mavlink %s)", self.camera.kind, cfg.camera.source,
+                         cfg.mavlink.connection if self.link else "off")
                 self.notifier.ready(self.status_line())
             if ready:
                 self.state = "running" if self.frames_flowing(now) else "stalled (no frames)"
@@ -523,13 +519,13 @@ class Daemon:
                 if self._worker_error:
                     self.exit_reason = self._worker_error
                     break
-                if cfg.service["exit_when_camera_ends"] or not self.camera.finished:
+                if cfg.service.exit_when_camera_ends or not self.camera.finished:
                     break
             self._stop.wait(0.05)
         return self.shutdown()
 
     def shutdown(self) -> int:
-        t_end = time.monotonic() + self.config.service["stop_timeout_s"]
+        t_end = time.monotonic() + self.config.service.stop_timeout_s
         self.state = "stopping"
         self.notifier.stopping(f"stopping ({self.exit_reason or 'requested'})")
         log.info("daemon: stopping (%s)", self.exit_reason or "requested")
@@ -553,7 +549,7 @@ class Daemon:
             self.outbox.close()
         if unfinished:
             log.error("daemon: %s did not finish within %.0f s", ", ".join(unfinished),
-                      self.config.service["stop_timeout_s"])
+                      self.config.service.stop_timeout_s)
             return 1
         if self._worker_error:
             log.error("daemon: %s", self._worker_error)

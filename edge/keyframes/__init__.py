@@ -8,6 +8,7 @@ from edge.keyframes.quality import BRIGHTNESS_SCORES, DEFAULT_BRIGHTNESS, normal
 from edge.keyframes.selector import MODES, STAGES, Keyframe, KeyframeSelector, SelectorConfig
 from edge.keyframes.semantic import semantic_scores
 from edge.keyframes.triggers import (
+    TRIGGERS,
     BaseTrigger,
     PoseTrigger,
     PoseTriggerConfig,
@@ -21,6 +22,7 @@ __all__ = [
     "DEFAULT_BRIGHTNESS",
     "MODES",
     "STAGES",
+    "TRIGGERS",
     "Keyframe",
     "KeyframeSelector",
     "SelectorConfig",

@@ -42,7 +42,7 @@ from edge.keyframes.quality import (
     normalise_in_window,
 )
 from edge.keyframes.semantic import semantic_scores
-from edge.keyframes.triggers import BaseTrigger, PoseTriggerConfig, VisualTriggerConfig
+from edge.keyframes.triggers import TRIGGERS, BaseTrigger, PoseTriggerConfig, VisualTriggerConfig
 from edge.keyframes.window import Window, candidate_window, max_after
 from edge.pose import Pose
 
@@ -100,16 +100,20 @@ class SelectorConfig:
     brightness: str = DEFAULT_BRIGHTNESS
 
     def validate(self) -> None:
+        """The one set of rules (the daemon's [selection] is checked by it too); one line naming the key."""
         if self.mode not in MODES:
-            raise ValueError(f"mode must be one of {', '.join(MODES)}, not {self.mode!r}")
+            raise ValueError(f"mode must be one of {', '.join(MODES)}, got {self.mode!r}")
+        if self.trigger not in TRIGGERS:
+            raise ValueError(f"trigger must be one of {', '.join(TRIGGERS)}, got {self.trigger!r}")
         if self.max_window < 1:
-            raise ValueError("max_window must be at least 1")
+            raise ValueError(f"max_window must be > 0, got {self.max_window!r}")
         if self.track_width < 32:
-            raise ValueError("track_width must be at least 32")
+            raise ValueError(f"track_width must be >= 32, got {self.track_width!r}")
         if not 0 <= self.border < 0.5:
-            raise ValueError("border must be in [0, 0.5)")
+            raise ValueError(f"border must be in [0, 0.5), got {self.border!r}")
         if self.brightness not in BRIGHTNESS_SCORES:
-            raise ValueError(f"brightness must be one of {', '.join(BRIGHTNESS_SCORES)}, not {self.brightness!r}")
+            raise ValueError(f"brightness must be one of {', '.join(BRIGHTNESS_SCORES)}, got {self.brightness!r}")
+        self.pose.validate()
 
 
 @dataclass

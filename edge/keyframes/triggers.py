@@ -26,7 +26,7 @@ import numpy as np
 
 from edge.pose import Pose, quat_angle
 
-__all__ = ["VisualTriggerConfig", "PoseTriggerConfig", "VisualTrigger", "PoseTrigger", "BaseTrigger"]
+__all__ = ["TRIGGERS", "VisualTriggerConfig", "PoseTriggerConfig", "VisualTrigger", "PoseTrigger", "BaseTrigger"]
 
 
 @dataclass
@@ -39,11 +39,24 @@ class VisualTriggerConfig:
     fb_max_error_px: float = 1.0  # forward–backward disagreement that counts as lost
 
 
+TRIGGERS = ("visual", "pose", "both")
+
+
 @dataclass
 class PoseTriggerConfig:
-    t_min: float = 0.15  # metres (COVINS-G EuRoC config; its docs suggest ~0.3 outdoors)
-    r_min: float = 0.15  # radians
+    # The drone's values (what edge-daemon has always used outdoors; COVINS-G's docs suggest about
+    # 0.3 m there). edge-replay keeps COVINS-G's EuRoC (indoor) 0.15 m / 0.15 rad as its defaults.
+    t_min: float = 0.3  # metres
+    r_min: float = 0.2  # radians
     min_interval_s: float = 0.0
+
+    def validate(self) -> None:
+        if not self.t_min > 0:
+            raise ValueError(f"t_min must be > 0, got {self.t_min!r}")
+        if not self.r_min > 0:
+            raise ValueError(f"r_min must be > 0, got {self.r_min!r}")
+        if not self.min_interval_s >= 0:
+            raise ValueError(f"min_interval_s must be >= 0, got {self.min_interval_s!r}")
 
 
 class VisualTrigger:
@@ -165,7 +178,7 @@ class BaseTrigger:
         pose: PoseTriggerConfig | None = None,
         visual_fallback: bool = True,
     ):
-        if use not in ("visual", "pose", "both"):
+        if use not in TRIGGERS:
             raise ValueError(f"base trigger must be visual, pose or both, not {use!r}")
         self.use = use
         self.visual = VisualTrigger(visual) if (use != "pose" or visual_fallback) else None

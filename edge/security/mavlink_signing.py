@@ -103,13 +103,13 @@ class MavlinkSigning:
         self._conn = None
 
     @classmethod
-    def from_config(cls, m: dict) -> "MavlinkSigning | None":
-        """From the daemon's [mavlink] section; None when no signing_key_file is set."""
-        if not m.get("signing_key_file"):
+    def from_config(cls, m) -> "MavlinkSigning | None":
+        """From the daemon's [mavlink] section (edge.daemon.config.MavlinkSection); None when no
+        signing_key_file is set."""
+        if not m.signing_key_file:
             return None
-        return cls(load_signing_key(m["signing_key_file"]), require=m.get("signing_require", True),
-                   allow_unsigned=m.get("signing_allow_unsigned", DEFAULT_ALLOW_UNSIGNED),
-                   link_id=m.get("signing_link_id", 0))
+        return cls(load_signing_key(m.signing_key_file), require=m.signing_require,
+                   allow_unsigned=m.signing_allow_unsigned, link_id=m.signing_link_id)
 
     def describe(self) -> str:
         if not self.require:
