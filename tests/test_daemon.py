@@ -335,7 +335,7 @@ threads = 1
 
 
 def test_threads_and_pinning_come_from_the_profile(tmp_path):
-    from edge.daemon.pipeline import Daemon
+    from edge.daemon.service import Daemon
 
     allowed = sorted(os.sched_getaffinity(0))
     d = Daemon(parse_config({"service": {"profile": "rpi5"}}))
@@ -369,7 +369,7 @@ def test_demo_on_the_built_in_samples(tmp_path, model_path):
 
 
 def test_auto_buffer_grows_on_drops_up_to_the_cap_and_a_fixed_one_never():
-    from edge.daemon.pipeline import Daemon
+    from edge.daemon.service import Daemon
 
     class Cam:
         def __init__(self):
@@ -435,7 +435,7 @@ def test_inference_threads_are_pinned(model_path):
     allowed = sorted(os.sched_getaffinity(0))
     if len(allowed) < 2 or not Path("/proc/self/task").is_dir():
         pytest.skip("needs Linux and at least 2 CPUs to tell pinned from unpinned")
-    from edge.daemon.pipeline import Daemon
+    from edge.daemon.service import Daemon
 
     d = Daemon(parse_config({"model": {"path": str(model_path)},
                              "service": {"threads": 2, "cpus": [allowed[-1]]}}))

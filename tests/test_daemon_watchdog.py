@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 from edge.daemon.config import parse_config
-from edge.daemon.pipeline import Daemon
+from edge.daemon.service import Daemon
 from edge.sdnotify import Notifier
 
 from test_daemon import NotifySocket

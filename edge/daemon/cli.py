@@ -126,7 +126,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
 
     from edge.daemon.logs import setup_logging
-    from edge.daemon.pipeline import Daemon, DaemonError
+    from edge.daemon.service import Daemon, DaemonError
 
     setup_logging(cfg.service.log_level)
     daemon = Daemon(cfg, config_path=a.config or (cfg.source if cfg.source != "<defaults>" else None))
