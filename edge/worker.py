@@ -5,7 +5,7 @@ all share it, so start, stop, join and health mean the same everywhere:
 
 * ``start()`` calls ``_open()`` first (open the device or socket; errors raise here, in the
   caller's thread), then starts the thread;
-* ``stop(timeout)`` sets ``_stop``, calls ``_wake()`` (for a thread blocked on something other
+* ``stop(timeout)`` sets ``_stop`` (``request_stop``), calls ``_wake()`` (for a thread blocked on something other
   than ``_stop``), joins, then calls ``_close()`` (release what ``_open`` took);
 * ``alive`` is what a supervisor checks (the daemon's watchdog and heartbeat).
 """
@@ -35,9 +35,13 @@ class Worker:
         self._thread.start()
         return self
 
-    def stop(self, timeout: float | None = None) -> None:
+    def request_stop(self) -> None:
+        """Ask the thread to end, without waiting for it (``join`` waits)."""
         self._stop.set()
         self._wake()
+
+    def stop(self, timeout: float | None = None) -> None:
+        self.request_stop()
         self.join(self.stop_timeout_s if timeout is None else timeout)
         self._close()
 

@@ -335,18 +335,18 @@ threads = 1
 
 
 def test_threads_and_pinning_come_from_the_profile(tmp_path):
-    from edge.daemon.service import Daemon
+    from edge.daemon.build import pin_current_thread, resolve_threads
 
     allowed = sorted(os.sched_getaffinity(0))
-    d = Daemon(parse_config({"service": {"profile": "rpi5"}}))
-    assert d.threads == 2 and d.profile_name == "rpi5"  # edge/targets/rpi5.toml: threads = 2
-    assert d.cpus == allowed[-2:]
-    d = Daemon(parse_config({"service": {"threads": 1, "cpus": [allowed[0]]}}))
-    assert d.threads == 1 and d.cpus == [allowed[0]]
+    threads, cpus, profile = resolve_threads(parse_config({"service": {"profile": "rpi5"}}).service)
+    assert threads == 2 and profile == "rpi5"  # edge/targets/rpi5.toml: threads = 2
+    assert cpus == allowed[-2:]
+    threads, cpus, _ = resolve_threads(parse_config({"service": {"threads": 1, "cpus": [allowed[0]]}}).service)
+    assert threads == 1 and cpus == [allowed[0]]
     seen = []
 
     def probe():
-        d._pin_current_thread()
+        pin_current_thread(cpus)
         seen.append(sorted(os.sched_getaffinity(0)))
 
     t = threading.Thread(target=probe)
@@ -435,12 +435,11 @@ def test_inference_threads_are_pinned(model_path):
     allowed = sorted(os.sched_getaffinity(0))
     if len(allowed) < 2 or not Path("/proc/self/task").is_dir():
         pytest.skip("needs Linux and at least 2 CPUs to tell pinned from unpinned")
-    from edge.daemon.service import Daemon
+    from edge.daemon.build import load_segmenter
 
-    d = Daemon(parse_config({"model": {"path": str(model_path)},
-                             "service": {"threads": 2, "cpus": [allowed[-1]]}}))
+    cfg = parse_config({"model": {"path": str(model_path)}})
     before = set(_task_cpus())
-    seg = d._load_segmenter(d.config.model)
+    seg = load_segmenter(cfg.model, 2, [allowed[-1]])
     new = {tid: cpus for tid, cpus in _task_cpus().items() if tid not in before}
     assert seg.threads["intra_op"] * seg.threads["batch_workers"] == 2
     assert new, "the segmenter started no worker thread"

@@ -10,14 +10,12 @@
 from __future__ import annotations
 
 import argparse
-import json
 import logging
-import os
 import sys
-import time
 from pathlib import Path
 
 from edge.daemon.config import ConfigError, load_config, preflight
+from edge.daemon.status import show_status
 
 log = logging.getLogger("edge.daemon")
 
@@ -37,57 +35,6 @@ def _summary(cfg) -> str:
         f"cpus {s.cpus or 'auto'}, status {s.status_file}",
     ]
     return "\n".join(lines)
-
-
-def _age(unix: float) -> str:
-    return f"{time.time() - unix:.1f} s ago"
-
-
-def show_status(path: Path, as_json: bool) -> int:
-    try:
-        s = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        print(f"edge-daemon: no status at {path} (not running, or another status_file in its config)",
-              file=sys.stderr)
-        return 3
-    except (OSError, json.JSONDecodeError) as e:
-        print(f"edge-daemon: cannot read status {path}: {e}", file=sys.stderr)
-        return 1
-    alive = True
-    try:
-        os.kill(int(s["pid"]), 0)
-    except (ProcessLookupError, KeyError, ValueError):
-        alive = False
-    except PermissionError:
-        pass
-    stale = time.time() - s.get("updated_unix", 0) > 5.0
-    if as_json:
-        s["alive"] = alive and not stale
-        print(json.dumps(s, indent=1))
-        return 0 if s["alive"] else 3
-    state = s["state"] if alive and not stale else f"not running (last state {s['state']!r}, {_age(s['updated_unix'])})"
-    cam, tel, ob = s["camera"], s["telemetry"], s.get("outbox") or {}
-    print(f"edge-daemon pid {s['pid']}: {state}")
-    print(f"  camera     {cam['kind']} {cam['source']}: {'connected' if cam['connected'] else 'NOT connected'}, "
-          f"{s['fps_in']:.1f} fps, {cam['captured']} captured, {cam['dropped']} dropped, "
-          f"{cam['reconnects']} reconnects{', ended' if cam['ended'] else ''}"
-          f"{(', last error: ' + cam['last_error']) if cam['last_error'] else ''}")
-    failed = f", {s['store_failed']} NOT stored" if s['store_failed'] else ""
-    print(f"  selection  {s['frames']} frames, {s['candidates']} candidates, {s['selected']} selected, "
-          f"{s['stored']} stored{failed}; "
-          f"{s['threads']} threads on CPUs {s['cpus']}")
-    age = "never heard" if tel["age_s"] is None else f"last heard {tel['age_s']:.1f} s before the status"
-    print(f"  telemetry  {tel['link']} ({age}), clock {tel['clock']}, autopilot {tel['autopilot']}, "
-          f"{tel['captures_sent']} CAMERA_IMAGE_CAPTURED sent, {tel['bad_data']} bad packets")
-    print(f"  outbox     {ob.get('line', 'closed')}; keyframe queue {s['keyframe_queue']}")
-    if s.get("uplink"):
-        print(f"  uplink     {s['uplink']}")
-    if s.get("last_keyframe"):
-        k = s["last_keyframe"]
-        print(f"  last       frame {k['frame']} score {k['score']} → {k['id']}{'' if k['pose'] else ' (no pose)'}")
-    if s.get("exit_reason"):
-        print(f"  exit       {s['exit_reason']}")
-    return 0 if alive and not stale else 3
 
 
 def main(argv: list[str] | None = None) -> int:
