@@ -26,19 +26,12 @@ import pytest
 from edge.daemon.config import ConfigError, load_config, parse_config, preflight
 from edge.daemon.logs import setup_logging
 from edge.sdnotify import Notifier, watchdog_interval
+from helpers import NotifySocket, free_udp_port
 
 REPO = Path(__file__).resolve().parents[1]
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 VIDEO = DATA / "videos" / "pexels_sample_video_for_text.mp4"
 TLOG = DATA / "mavlink_logs" / "dronekit_flight_replay_flight.tlog"
-
-
-def _free_udp_port() -> int:
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
 
 
 @pytest.fixture(scope="module")
@@ -128,38 +121,6 @@ def test_check_config_cli(tmp_path, model_path):
 
 # -- sd_notify and logs ------------------------------------------------------------------------
 
-class NotifySocket:
-    """A fake systemd: an abstract-namespace datagram socket collecting notifications."""
-
-    def __init__(self):
-        self.name = f"@mininet-edge-test-{os.getpid()}-{time.monotonic_ns()}"
-        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
-        self.sock.bind("\0" + self.name[1:])
-        self.sock.settimeout(0.2)
-        self.messages: list[dict] = []
-        self._stop = threading.Event()
-        self._t = threading.Thread(target=self._run, daemon=True)
-        self._t.start()
-
-    def _run(self):
-        while not self._stop.is_set():
-            try:
-                data = self.sock.recv(4096)
-            except socket.timeout:
-                continue
-            except OSError:
-                return
-            self.messages.append(dict(line.split("=", 1) for line in data.decode().split("\n") if "=" in line))
-
-    def has(self, key: str, value: str | None = None) -> bool:
-        return any(key in m and (value is None or m[key] == value) for m in self.messages)
-
-    def close(self):
-        self._stop.set()
-        self._t.join(1)
-        self.sock.close()
-
-
 def test_sdnotify_abstract_and_path_sockets(tmp_path):
     fake = NotifySocket()
     try:
@@ -211,7 +172,7 @@ def test_end_to_end_video_and_replayed_flight(tmp_path, model_path):
     from edge.mavlink.recorded_autopilot import RecordedAutopilot
     from edge.outbox import Outbox, OutboxConfig
 
-    port = _free_udp_port()
+    port = free_udp_port()
     status_file = tmp_path / "status.json"
     cfg_text = f"""
 [camera]

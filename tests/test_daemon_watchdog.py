@@ -15,7 +15,7 @@ from edge.daemon.config import parse_config
 from edge.daemon.service import Daemon
 from edge.sdnotify import Notifier
 
-from test_daemon import NotifySocket
+from helpers import NotifySocket
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 MOTION = DATA / "videos" / "pexels_sample_video_for_motion.mp4"

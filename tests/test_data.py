@@ -96,7 +96,7 @@ def test_matplotlib_fonts_alone_suffice():
 
 
 def test_annotated_background_keeps_its_labels(tmp_path):
-    from tests.test_eval import make_icdar_folder
+    from helpers import make_icdar_folder
     folder = make_icdar_folder(tmp_path / "d", n=2, size=(512, 256))
     bgs = load_backgrounds([{"kind": "icdar2015", "path": str(folder), "ids": "1-2"}])
     assert len(bgs) == 2 and (bgs[0].mask == 1).any() and (bgs[0].mask == IGNORE_INDEX).any()
@@ -107,7 +107,7 @@ def test_annotated_background_keeps_its_labels(tmp_path):
 
 
 def test_vocabulary_excludes_dont_care_and_other_ids(tmp_path):
-    from tests.test_eval import make_icdar_folder
+    from helpers import make_icdar_folder
     folder = make_icdar_folder(tmp_path / "d", n=2)
     words = tmp_path / "w"
     words.mkdir()
@@ -212,7 +212,7 @@ def test_median_frequency_weights_with_power():
 
 
 def test_mixture_is_deterministic_and_respects_weights(tmp_path, generator):
-    from tests.test_eval import make_icdar_folder
+    from helpers import make_icdar_folder
     icdar = IcdarFolder(make_icdar_folder(tmp_path / "d", n=2))
     ds = MixtureDataset([icdar, generator], [1.0, 0.0], (128, 64), AugmentConfig(), seed=5, crop=(64, 64))
     x1, y1 = ds[3]

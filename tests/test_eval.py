@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import cv2
 import numpy as np
 import pytest
 import torch
@@ -16,28 +15,9 @@ from mininet.cli_eval import main as eval_main
 from mininet.data.icdar2015 import IGNORE_INDEX, parse_id_ranges, rasterize_words, read_icdar_gt
 from mininet.evaluation import SegmentationMetrics, evaluate_folder, paired_iou_difference
 from mininet.models import MiniNet
+from helpers import make_icdar_folder
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data"
-
-
-def make_icdar_folder(root: Path, n: int = 3, size=(320, 200)) -> Path:
-    """A small ICDAR-layout folder: grey images with white rectangles as words, one ``###``
-    region per image, a BOM and a comma-containing transcription in the first file."""
-    (root / "images").mkdir(parents=True)
-    (root / "gt").mkdir()
-    rng = np.random.default_rng(0)
-    w, h = size
-    for i in range(1, n + 1):
-        img = np.full((h, w, 3), 90, np.uint8)
-        lines = []
-        for _ in range(2):
-            x, y = int(rng.integers(0, w - 80)), int(rng.integers(0, h - 30))
-            img[y:y + 20, x:x + 60] = 250
-            lines.append(f"{x},{y},{x + 59},{y},{x + 59},{y + 19},{x},{y + 19},HELLO, WORLD")
-        lines.append(f"{w - 40},{h - 30},{w - 10},{h - 30},{w - 10},{h - 10},{w - 40},{h - 10},###")
-        cv2.imwrite(str(root / "images" / f"img_{i}.jpg"), img)
-        (root / "gt" / f"gt_img_{i}.txt").write_text("\ufeff" + "\n".join(lines) + "\n", encoding="utf-8")
-    return root
 
 
 class ConstantText(nn.Module):

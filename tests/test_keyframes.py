@@ -21,19 +21,7 @@ from edge.keyframes import (
     semantic_scores,
 )
 from edge.pose import Pose, quat_from_euler
-from test_segmenter import make_red_text_model
-
-
-def texture(seed: int, w: int = 900, h: int = 160) -> np.ndarray:
-    rng = np.random.default_rng(seed)
-    img = rng.integers(0, 256, (h // 4, w // 4), dtype=np.uint8)
-    img = cv2.resize(img, (w, h), interpolation=cv2.INTER_CUBIC)
-    return cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
-
-
-def pan(tex: np.ndarray, i: int, speed: int = 3, w: int = 160, h: int = 120) -> np.ndarray:
-    x = (i * speed) % (tex.shape[1] - w)
-    return np.ascontiguousarray(tex[:h, x : x + w])
+from helpers import make_red_text_model, pan, texture
 
 
 # -- window --------------------------------------------------------------------------------------

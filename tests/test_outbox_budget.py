@@ -17,7 +17,7 @@ from edge.outbox.imaging import ReencodeError, fit_to_cap
 from edge.outbox.transports import Transport
 from edge.outbox.transports.http import HTTPConfig, HTTPTransport
 
-from outbox_helpers import Ground, free_port, ground_db, jpeg
+from helpers import Ground, free_port, ground_db, jpeg
 
 
 class FakeClock:

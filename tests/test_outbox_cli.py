@@ -11,7 +11,7 @@ import numpy as np
 from edge.outbox import Outbox, OutboxConfig
 from edge.outbox.cli import main
 
-from outbox_helpers import REPO, Ground, free_port, ground_db, jpeg
+from helpers import REPO, Ground, free_port, ground_db, jpeg
 
 
 def make_box(root, n=4):

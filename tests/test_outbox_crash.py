@@ -13,7 +13,7 @@ import time
 from edge.outbox import Outbox, OutboxConfig
 from edge.outbox import envelope as env_mod
 
-from outbox_helpers import REPO
+from helpers import REPO
 
 CYCLES = int(os.environ.get("OUTBOX_KILL_CYCLES", "50"))  # raise it for a soak run
 
@@ -29,7 +29,7 @@ def test_kill9_never_loses_an_acknowledged_item_or_shows_a_partial_file(tmp_path
         errlog = tmp_path / "writer.err"
         with open(errlog, "wb") as err:
             proc = subprocess.Popen(
-                [sys.executable, str(REPO / "tests" / "outbox_helpers.py"), "writer", str(root), str(cycle)],
+                [sys.executable, str(REPO / "tests" / "helpers.py"), "writer", str(root), str(cycle)],
                 stdout=subprocess.PIPE, stderr=err, cwd=REPO,
             )
         first = proc.stdout.readline()

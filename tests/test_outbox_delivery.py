@@ -18,7 +18,7 @@ from ground.http import GroundHTTPServer
 from ground.store import GroundStore
 from edge.outbox.transports import ItemRejected, Transport
 
-from outbox_helpers import MOSQUITTO, Ground, Mosquitto, free_port, ground_db, jpeg, wait_for
+from helpers import MOSQUITTO, Ground, Mosquitto, free_port, ground_db, jpeg, wait_for
 
 needs_mosquitto = pytest.mark.skipif(MOSQUITTO is None, reason="Debian's mosquitto broker is not installed "
                                      "(apt-get install mosquitto; listed in scripts/system-packages.txt)")

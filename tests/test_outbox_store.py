@@ -14,7 +14,7 @@ from edge.outbox import Outbox, OutboxConfig, OutboxCorrupt
 from edge.outbox import envelope as env_mod
 from edge.outbox.cli import main as queue_main
 
-from outbox_helpers import jpeg
+from helpers import jpeg
 
 
 def cfg(tmp_path, **kw):

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import math
 import random
-import struct
 import threading
 from pathlib import Path
 
@@ -13,6 +12,7 @@ import pytest
 
 from edge.pose import PoseBuffer, euler_from_quat, quat_angle, quat_from_euler, quat_slerp
 from edge.tlog import TlogError, read_tlog
+from helpers import synthetic_flight, write_tlog
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 FLIGHT = SHARED / "mavlink_logs" / "dronekit_flight_replay_flight.tlog"
@@ -92,37 +92,9 @@ def test_ring_is_bounded_and_thread_safe():
     assert t1 == pytest.approx(204.99) and t0 > 200
 
 
-def _write_tlog(path: Path, messages, garbage_every: int = 0) -> None:
-    from pymavlink.dialects.v20 import common as mavlink2
-
-    mav = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
-    rng = random.Random(1)
-    with open(path, "wb") as f:
-        for i, (recv_unix, msg) in enumerate(messages):
-            f.write(struct.pack(">Q", int(recv_unix * 1e6) & ~3) + msg.pack(mav))
-            if garbage_every and i % garbage_every == 0:
-                f.write(bytes(rng.randrange(256) for _ in range(rng.randrange(1, 60))))
-
-
-def _synthetic_flight(t0_unix=1.7e9):
-    """North at 2 m/s, yawing at 0.5 rad/s; received with 50–400 ms radio delay; one reboot at 20 s."""
-    from pymavlink.dialects.v20 import common as mavlink2
-
-    rng = random.Random(0)
-    msgs = []
-    for k in range(300):  # 10 Hz for 30 s
-        t = k * 0.1
-        boot_ms = int(t * 1000) + 5000 if t < 20 else int((t - 20) * 1000) + 1000  # reboot at t = 20 s
-        delay = 0.05 + 0.35 * rng.random()
-        msgs.append((t0_unix + t + delay, mavlink2.MAVLink_attitude_message(boot_ms, 0.0, 0.0, 0.5 * t, 0, 0, 0)))
-        msgs.append((t0_unix + t + delay, mavlink2.MAVLink_local_position_ned_message(boot_ms, 2.0 * t, 0.0, -10.0, 2, 0, 0)))
-    msgs.sort(key=lambda m: m[0])
-    return msgs
-
-
 def test_tlog_places_poses_on_the_autopilot_clock(tmp_path):
     path = tmp_path / "flight.tlog"
-    _write_tlog(path, _synthetic_flight())
+    write_tlog(path, synthetic_flight())
     log = read_tlog(path)
     assert log.counts["ATTITUDE"] == 300 and log.counts["LOCAL_POSITION_NED"] == 300
     assert log.sessions == 2
@@ -140,7 +112,7 @@ def test_tlog_places_poses_on_the_autopilot_clock(tmp_path):
 
 def test_tlog_survives_garbage_bytes_and_rejects_garbage_files(tmp_path):
     path = tmp_path / "noisy.tlog"
-    _write_tlog(path, _synthetic_flight(), garbage_every=7)
+    write_tlog(path, synthetic_flight(), garbage_every=7)
     log = read_tlog(path)
     assert log.counts["ATTITUDE"] > 250  # a few packets next to garbage may be lost, never the run
     junk = tmp_path / "junk.tlog"

@@ -14,9 +14,9 @@ from edge.evaluation.ocr import normalise_word, text_metrics
 from edge.evaluation.place import OrbVocabulary, retrieval_accuracy
 from edge.replay.cli import main
 from edge.replay.source import open_recording
-from test_keyframes import pan, texture
-from test_pose import _synthetic_flight, _write_tlog
-from test_segmenter import make_red_text_model
+from helpers import pan, texture
+from helpers import synthetic_flight, write_tlog
+from helpers import make_red_text_model
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 
@@ -58,7 +58,7 @@ def test_replay_writes_keyframes_jpegs_and_report(tmp_path):
     root = _write_euroc(tmp_path / "seq")
     model = make_red_text_model(tmp_path / "red.onnx")
     tlog = tmp_path / "flight.tlog"
-    _write_tlog(tlog, _synthetic_flight())
+    write_tlog(tlog, synthetic_flight())
     out = tmp_path / "out"
     rc = main([str(root), "--model", str(model), "--out", str(out), "--tlog", str(tlog), "--time-offset", "5",
                "--mode", "full", "--threads", "1"])

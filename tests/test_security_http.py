@@ -21,8 +21,8 @@ from edge.outbox.transports.http import CONTENT_TYPE
 from ground.receiver import RateLimiter, TokenTable
 from edge.security.tls import client_context, server_context
 
-from outbox_helpers import ground_db, jpeg
-from security_helpers import FAST, OPENSSL, TestPKI, drain_all, secret_file
+from helpers import ground_db, jpeg
+from helpers import FAST, OPENSSL, TestPKI, drain_all, secret_file
 
 TOKENS = {"uav1": "t1-" + "a" * 40, "uav2": "t2-" + "b" * 40}
 
@@ -270,7 +270,7 @@ def test_edge_ground_cli_serves_https_with_tokens(tmp_path, pki, token_file):
     import subprocess
     import sys
 
-    from outbox_helpers import REPO, free_port, wait_port
+    from helpers import REPO, free_port, wait_port
 
     port = free_port()
     crt, key = pki.server

@@ -14,7 +14,7 @@ from edge.mavlink import MavlinkLink, mavlink
 from edge.security.mavlink_signing import MavlinkSigning, load_signing_key
 from pymavlink import mavutil
 
-from security_helpers import secret_file
+from helpers import secret_file
 
 KEY = bytes(range(32))
 OTHER_KEY = bytes(range(100, 132))

@@ -15,8 +15,8 @@ from ground.mqtt import GroundMQTTSubscriber
 from ground.store import GroundStore
 from edge.outbox.transports.mqtt import MQTTSecurity, new_client
 
-from outbox_helpers import jpeg, wait_for
-from security_helpers import FAST, MOSQUITTO, MOSQUITTO_PASSWD, OPENSSL, SecureMosquitto, TestPKI, drain_all, secret_file
+from helpers import jpeg, wait_for
+from helpers import FAST, MOSQUITTO, MOSQUITTO_PASSWD, OPENSSL, SecureMosquitto, TestPKI, drain_all, secret_file
 
 pytestmark = pytest.mark.skipif(MOSQUITTO is None or MOSQUITTO_PASSWD is None or OPENSSL is None,
                                 reason="needs Debian's mosquitto (with mosquitto_passwd) and openssl "
@@ -205,7 +205,7 @@ def test_edge_ground_cli_logs_in_over_tls(tmp_path, broker, pki, pwfiles):
     import subprocess
     import sys
 
-    from outbox_helpers import REPO
+    from helpers import REPO
 
     proc = subprocess.Popen([sys.executable, "-m", "ground", "--root", str(tmp_path / "g"),
                              "--mqtt", f"127.0.0.1:{broker.port}", "--client-id", f"ground-cli-{tmp_path.name}",

@@ -15,7 +15,7 @@ from edge.outbox import make_transport
 from edge.security import Secret, SecretFileError, read_secret, resolve_secret_path
 from edge.security.mavlink_signing import load_signing_key
 
-from security_helpers import secret_file
+from helpers import secret_file
 
 REPO = Path(__file__).resolve().parents[1]
 

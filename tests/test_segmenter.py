@@ -1,6 +1,6 @@
 """edge.segmenter: reads the model's metadata, runs a batch in one call, returns target-class masks.
 
-Also home of the small ONNX models the keyframe/replay tests share (``make_red_text_model``).
+The small ONNX model the keyframe/replay tests share (``make_red_text_model``) is in helpers.
 """
 
 from __future__ import annotations
@@ -11,56 +11,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from edge.contract import (
-    INPUT_CONTRACT,
-    META_ARCHITECTURE,
-    META_CLASS_NAMES,
-    META_INPUT_HEIGHT,
-    META_INPUT_WIDTH,
-    META_PRECISION,
-)
+from edge.contract import META_CLASS_NAMES
 from edge.segmenter import Segmenter, SegmenterError
-
-
-def _metadata(width: int, height: int, classes=("background", "text"), precision="fp32") -> dict[str, str]:
-    return {
-        META_ARCHITECTURE: "test",
-        META_CLASS_NAMES: json.dumps(list(classes)),
-        META_INPUT_WIDTH: str(width),
-        META_INPUT_HEIGHT: str(height),
-        META_PRECISION: precision,
-        **INPUT_CONTRACT.to_metadata(),
-    }
-
-
-def make_red_text_model(path: Path, width: int = 128, height: int = 64, metadata: dict | None = None,
-                        batch: int | str = "N") -> Path:
-    """A 1×1-conv "segmenter" whose text class is saturated red: deterministic ground truth for tests.
-
-    With the contract's x/255 − 0.5 on BGR input, text logit = R − (B + G)/2 is 1.0 on pure red and
-    ≤ 0 on grey/white/black, against a constant 0.5 background logit.
-    """
-    onnx = pytest.importorskip("onnx")
-    from onnx import TensorProto, helper
-
-    w = np.zeros((2, 3, 1, 1), np.float32)
-    w[1, :, 0, 0] = [-0.5, -0.5, 1.0]  # B, G, R
-    b = np.array([0.5, 0.0], np.float32)
-    graph = helper.make_graph(
-        [helper.make_node("Conv", ["image", "w", "b"], ["logits"])],
-        "red_text",
-        [helper.make_tensor_value_info("image", TensorProto.FLOAT, [batch, 3, height, width])],
-        [helper.make_tensor_value_info("logits", TensorProto.FLOAT, [batch, 2, height, width])],
-        [helper.make_tensor("w", TensorProto.FLOAT, w.shape, w.ravel()),
-         helper.make_tensor("b", TensorProto.FLOAT, b.shape, b)],
-    )
-    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
-    model.ir_version = 8
-    for k, v in (_metadata(width, height) if metadata is None else metadata).items():
-        p = model.metadata_props.add()
-        p.key, p.value = k, v
-    onnx.save(model, str(path))
-    return path
+from helpers import make_red_text_model, model_metadata
 
 
 def red_square_frame(w: int, h: int, box: tuple[int, int, int, int] | None, bg: int = 200) -> np.ndarray:
@@ -129,13 +82,13 @@ def test_missing_and_corrupt_models_give_one_line_errors(tmp_path):
 
 
 def test_metadata_problems_are_reported(tmp_path):
-    meta = _metadata(128, 64, classes=("background", "person"))
+    meta = model_metadata(128, 64, classes=("background", "person"))
     with pytest.raises(SegmenterError, match="no class 'text'"):
         Segmenter(make_red_text_model(tmp_path / "a.onnx", metadata=meta))
-    meta = _metadata(100, 64)
+    meta = model_metadata(100, 64)
     with pytest.raises(SegmenterError, match="multiple of 64"):
         Segmenter(make_red_text_model(tmp_path / "b.onnx", metadata=meta))
-    meta = _metadata(128, 64, classes=("a", "b", "text"))
+    meta = model_metadata(128, 64, classes=("a", "b", "text"))
     with pytest.raises(SegmenterError, match="3 class names but the output has 2"):
         Segmenter(make_red_text_model(tmp_path / "c.onnx", metadata=meta))
     # No size metadata, dynamic spatial dims in the graph: nothing to feed it.
@@ -157,7 +110,7 @@ def make_mininet_model(path: Path, width: int = 128, height: int = 64) -> Path:
         dynamic_axes={"image": {0: "batch"}, "logits": {0: "batch"}}, dynamo=False, opset_version=17,
     )
     m = onnx.load(str(path))
-    for k, v in _metadata(width, height).items():
+    for k, v in model_metadata(width, height).items():
         p = m.metadata_props.add()
         p.key, p.value = k, v
     onnx.save(m, str(path))

@@ -17,7 +17,7 @@ from mininet.checkpoint import load_checkpoint, read_checkpoint, release_checkpo
 from mininet.cli_train import main as train_main
 from mininet.train import load_config, train
 from mininet.train.loop import poly_lr
-from tests.test_eval import make_icdar_folder
+from helpers import make_icdar_folder
 
 REPO = Path(__file__).resolve().parents[1]
 
