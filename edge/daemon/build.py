@@ -21,7 +21,7 @@ from edge.camera import Camera, CameraError
 from edge.daemon.config import CameraSection, DaemonConfig, MavlinkSection, ModelSection, SelectionSection
 
 __all__ = ["DaemonError", "resolve_threads", "pin_current_thread", "load_segmenter", "build_selector",
-           "open_outbox", "build_uplink", "open_camera", "buffer_cap", "auto_buffer", "grown_buffer",
+           "open_outbox", "build_uplink", "feed_radio_status", "open_camera", "buffer_cap", "auto_buffer", "grown_buffer",
            "MavlinkParts", "open_mavlink", "AUTO_BUFFER_MAX_BYTES"]
 
 log = logging.getLogger("edge.daemon")
@@ -92,14 +92,23 @@ def open_outbox(cfg: DaemonConfig):
         raise DaemonError(str(e)) from None
 
 
-def build_uplink(cfg: DaemonConfig, outbox, radio=None):
-    """The uplink for ``[uplink] transport``, None without one (keyframes stay in the outbox)."""
+def build_uplink(cfg: DaemonConfig, outbox):
+    """The uplink for ``[uplink] transport``, None without one (keyframes stay in the outbox). Its
+    budget follows RADIO_STATUS (``uplink.radio``, fed by :func:`feed_radio_status`) unless
+    ``[uplink.radio] enabled = false`` or MAVLink is off."""
     if not cfg.uplink.transport:
         return None
-    from edge.outbox import Uplink, make_transport
+    from edge.outbox import RadioStatusAdapter, Uplink, make_transport
 
+    radio = RadioStatusAdapter(cfg.uplink.radio) if cfg.uplink.radio.enabled and cfg.mavlink.enabled else None
     return Uplink(outbox, make_transport(cfg.uplink.transport, cfg.uplink.settings), cfg.uplink.config,
                   radio=radio)
+
+
+def feed_radio_status(link, radio) -> None:
+    """Every RADIO_STATUS on the link (injected by the telemetry radio, or forwarded by the autopilot)
+    updates the uplink's budget adaptation, stamped with its arrival time."""
+    link.add_handler("RADIO_STATUS", lambda msg, t_rx: radio.update_from_mavlink(msg, now=t_rx))
 
 
 def open_camera(c: CameraSection) -> Camera:

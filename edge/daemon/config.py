@@ -26,7 +26,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from edge.keyframes import PoseTriggerConfig, SelectorConfig, VisualTriggerConfig
-from edge.outbox import OutboxConfig, UplinkConfig
+from edge.outbox import OutboxConfig, RadioConfig, UplinkConfig
 from edge.tomlfile import read_toml
 
 __all__ = ["ConfigError", "DaemonConfig", "CameraSection", "ModelSection", "SelectionSection", "MavlinkSection",
@@ -143,11 +143,13 @@ class MavlinkSection:
 @dataclass(frozen=True)
 class UplinkSection:
     """``[uplink]``: ``transport`` (none: keyframes stay in the outbox), its ``[uplink.settings]``,
-    and the ``UplinkConfig`` keys beside them."""
+    the ``UplinkConfig`` keys beside them, and ``[uplink.radio]`` (``RadioConfig``: how the budget
+    follows the RADIO_STATUS heard on the MAVLink link)."""
 
     transport: str = ""
     settings: dict = field(default_factory=dict)
     config: UplinkConfig = field(default_factory=UplinkConfig)
+    radio: RadioConfig = field(default_factory=RadioConfig)
 
 
 def _cpu_list(v) -> bool:
@@ -276,17 +278,24 @@ def _parse_uplink(raw: dict, source: str) -> UplinkSection:
     up = dict(raw)
     transport = up.pop("transport", "")
     settings = up.pop("settings", {})
+    radio = up.pop("radio", {})
     if not isinstance(transport, str):
         raise ConfigError(f"{source}: [uplink] transport must be a string")
     if not isinstance(settings, dict):
         raise ConfigError(f"{source}: [uplink.settings] must be a table")
+    if not isinstance(radio, dict):
+        raise ConfigError(f"{source}: [uplink.radio] must be a table")
+    try:
+        radio_config = RadioConfig.from_dict(radio)
+    except (TypeError, ValueError) as e:
+        raise ConfigError(f"{source}: [uplink.radio] {e}") from None
     try:
         config = UplinkConfig.from_dict(up)
         if transport:
             transport_config(transport, settings)  # keys and values only: no secret is read here
     except (TypeError, ValueError) as e:
         raise ConfigError(f"{source}: [uplink] {e}") from None
-    return UplinkSection(transport=transport, settings=settings, config=config)
+    return UplinkSection(transport=transport, settings=settings, config=config, radio=radio_config)
 
 
 def preflight(cfg: DaemonConfig) -> None:

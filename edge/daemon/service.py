@@ -35,7 +35,8 @@ from edge.daemon import build
 from edge.daemon.build import DaemonError
 from edge.daemon.config import ConfigError, DaemonConfig, load_config, preflight
 from edge.daemon.selector_loop import SelectorLoop
-from edge.daemon.status import CameraStatus, DaemonStatus, OutboxStatus, TelemetryStatus
+from edge.daemon.status import (BudgetStatus, CameraStatus, DaemonStatus, OutboxStatus, RadioStatus,
+                                TelemetryStatus)
 from edge.daemon.writer import KeyframeWriter
 from edge.sdnotify import Notifier, watchdog_interval
 
@@ -89,6 +90,8 @@ class Daemon:
         if cfg.mavlink.enabled:
             self.mavlink = build.open_mavlink(cfg.mavlink, self.camera, cfg.camera.mount_rpy_deg,
                                               self.outbox.stats().counters.get("enqueued", 0), self.healthy)
+            if self.uplink is not None and self.uplink.radio is not None:
+                build.feed_radio_status(self.mavlink.link, self.uplink.radio)
         self.selector_loop = SelectorLoop(self.camera, self.selector, self._keyframes, cpus=self.cpus,
                                           pose_at=self._pose_at, on_drops=self._grow_buffer)
         self.writer = KeyframeWriter(self._keyframes, self.outbox,
@@ -155,10 +158,21 @@ class Daemon:
                 bad_data=mav.link.stats.bad_data if mav else 0,
                 captures_sent=mav.camera_component.sent_captures if mav else 0),
             outbox=None if ob is None else OutboxStatus(items=ob.items, bytes=ob.bytes, line=ob.line()),
-            uplink=self.uplink.stats.line() if self.uplink else None,
+            uplink=self.uplink.stats.line() if self.uplink else None, budget=self._budget_status(now),
             threads=self.inference_threads, cpus=self.cpus, profile=self.profile_name,
             last_keyframe=self.writer.last if self.writer else None, exit_reason=self.exit_reason,
         )
+
+    def _budget_status(self, now: float) -> BudgetStatus | None:
+        up = self.uplink
+        if up is None:
+            return None
+        r = up.radio
+        radio = None if r is None else RadioStatus(
+            txbuf=r.txbuf, rssi=r.rssi, slowdown_ms=r.slowdown_ms, factor=round(r.factor(now), 4),
+            age_s=None if r.last_update is None else round(now - r.last_update, 2), updates=r.updates)
+        return BudgetStatus(rate_bytes_s=round(up.stats.rate_bytes_s, 1), base_rate_bytes_s=up.config.rate_bytes_s,
+                            radio=radio)
 
     def _publish_status(self) -> None:
         s = self.status()

@@ -17,7 +17,8 @@ from typing import Any
 
 from edge.durable import write_atomic
 
-__all__ = ["DaemonStatus", "CameraStatus", "TelemetryStatus", "OutboxStatus", "LastKeyframe", "show_status",
+__all__ = ["DaemonStatus", "CameraStatus", "TelemetryStatus", "OutboxStatus", "BudgetStatus", "RadioStatus",
+           "LastKeyframe", "show_status",
            "STALE_AFTER_S"]
 
 STALE_AFTER_S = 5.0  # a status file not rewritten for this long belongs to a daemon that is gone
@@ -62,6 +63,25 @@ class OutboxStatus:
 
 
 @dataclass
+class RadioStatus:
+    """The last RADIO_STATUS the uplink's budget follows (edge.outbox.budget.RadioStatusAdapter)."""
+
+    txbuf: int | None = None        # free transmit buffer, %
+    rssi: int | None = None         # local signal strength (SiK scale 0..254)
+    slowdown_ms: int = 0            # ArduPilot's stream_slowdown_ms state
+    factor: float = 1.0             # the budget's scale now: 1000 / (1000 + slowdown_ms); 1 when stale
+    age_s: float | None = None      # since the last RADIO_STATUS; None = never heard
+    updates: int = 0
+
+
+@dataclass
+class BudgetStatus:
+    rate_bytes_s: float = 0.0       # the uplink's budget now
+    base_rate_bytes_s: float = 0.0  # [uplink] rate_bytes_s
+    radio: RadioStatus | None = None  # None: the budget does not follow RADIO_STATUS
+
+
+@dataclass
 class LastKeyframe:
     frame: int = 0                  # the selector's frame count (see Keyframe.frame)
     id: str = ""
@@ -90,6 +110,7 @@ class DaemonStatus:
     telemetry: TelemetryStatus = field(default_factory=TelemetryStatus)
     outbox: OutboxStatus | None = None
     uplink: str | None = None       # the uplink's one-line summary
+    budget: BudgetStatus | None = None  # None: no uplink
     threads: int = 0                # inference threads
     cpus: list = field(default_factory=list)
     profile: str = ""
@@ -106,6 +127,9 @@ class DaemonStatus:
         s.telemetry = _from(TelemetryStatus, d.get("telemetry")) or TelemetryStatus()
         s.outbox = _from(OutboxStatus, d.get("outbox"))
         s.last_keyframe = _from(LastKeyframe, d.get("last_keyframe"))
+        s.budget = _from(BudgetStatus, d.get("budget"))
+        if s.budget is not None:
+            s.budget.radio = _from(RadioStatus, s.budget.radio)
         return s
 
     def write(self, path: Path) -> None:
@@ -178,6 +202,12 @@ def show_status(path: Path, as_json: bool) -> int:
     print(f"  outbox     {s.outbox.line if s.outbox else 'closed'}; keyframe queue {s.keyframe_queue}")
     if s.uplink:
         print(f"  uplink     {s.uplink}")
+    radio = s.budget.radio if s.budget else None
+    if radio is not None:
+        heard = "no RADIO_STATUS yet" if radio.age_s is None else (
+            f"txbuf {radio.txbuf} %, rssi {radio.rssi}, slowdown {radio.slowdown_ms} ms, "
+            f"{radio.age_s:.1f} s ago")
+        print(f"  radio      budget x{radio.factor:.2f} of {s.budget.base_rate_bytes_s / 1000:.1f} kB/s ({heard})")
     if s.last_keyframe:
         k = s.last_keyframe
         print(f"  last       frame {k.frame} score {k.score} → {k.id}{'' if k.pose else ' (no pose)'}")

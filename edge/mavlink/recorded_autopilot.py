@@ -7,6 +7,8 @@ Like a real autopilot it answers TIMESYNC requests from a boot clock consistent 
 replayed ``time_boot_ms`` (fitted from the log: boot ms ≈ log time − constant), so a
 companion's clock sync and pose interpolation work exactly as in flight. It cannot change a
 recorded stream's rate, so SET_MESSAGE_INTERVAL is answered MAV_RESULT_UNSUPPORTED, truthfully.
+With ``radio=True`` the telemetry radio's RADIO_STATUS (its own system id, e.g. a SiK radio's 51)
+is played too, as a radio on the link would inject it.
 
     python -m edge.mavlink.recorded_autopilot edge/samples/flight_slice.tlog --to udpout:127.0.0.1:14550
 """
@@ -39,7 +41,7 @@ class RecordedAutopilot(Worker):
     thread_name = "recorded-autopilot"
 
     def __init__(self, path: str | Path, target: str = "udpout:127.0.0.1:14550", *, speed: float = 1.0,
-                 loop: bool = False, start_s: float = 0.0, duration_s: float | None = None):
+                 loop: bool = False, start_s: float = 0.0, duration_s: float | None = None, radio: bool = False):
         if speed <= 0:
             raise ValueError("recorded autopilot: speed must be > 0")
         self.path = Path(path)
@@ -48,6 +50,7 @@ class RecordedAutopilot(Worker):
         self.target = target
         self.speed = speed
         self.loop = loop
+        self.radio = radio  # also play the telemetry radio's own RADIO_STATUS, as a radio on the link injects it
         self.records: list[_Record] = []
         self.autopilot: tuple[int, int] | None = None
         self._boot_minus_log_ms = 0.0
@@ -82,7 +85,8 @@ class RecordedAutopilot(Worker):
         t_lo = t_first + start_s
         t_hi = float("inf") if duration_s is None else t_lo + duration_s
         for m in msgs:
-            if m.get_srcSystem() != sysid or not t_lo <= m._timestamp < t_hi:
+            ours = m.get_srcSystem() == sysid or (self.radio and m.get_type() == "RADIO_STATUS")
+            if not ours or not t_lo <= m._timestamp < t_hi:
                 continue  # the ground station's side of the recording, or outside the slice
             self.records.append(_Record(m._timestamp, bytes(m.get_msgbuf())))
             if (m.get_srcSystem(), m.get_srcComponent()) == self.autopilot and hasattr(m, "time_boot_ms"):
@@ -158,9 +162,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--loop", action="store_true")
     ap.add_argument("--start", type=float, default=0.0, help="skip this many seconds of the log")
     ap.add_argument("--duration", type=float, help="play only this many seconds")
+    ap.add_argument("--radio", action="store_true", help="also play the radio's RADIO_STATUS (txbuf, rssi)")
     a = ap.parse_args(argv)
     try:
-        r = RecordedAutopilot(a.tlog, a.to, speed=a.speed, loop=a.loop, start_s=a.start, duration_s=a.duration)
+        r = RecordedAutopilot(a.tlog, a.to, speed=a.speed, loop=a.loop, start_s=a.start, duration_s=a.duration,
+                              radio=a.radio)
     except (OSError, ValueError) as e:
         print(f"recorded autopilot: {e}", file=sys.stderr)
         return 1

@@ -10,6 +10,8 @@ import time
 from dataclasses import dataclass
 from typing import Any, Callable
 
+from .config_dict import from_dict
+
 __all__ = ["RadioStatusAdapter", "RadioConfig", "scaled_rate"]
 
 
@@ -20,6 +22,7 @@ def scaled_rate(base_rate: float, factor: float) -> float:
 
 @dataclass
 class RadioConfig:
+    enabled: bool = True  # the daemon feeds its link's RADIO_STATUS to the uplink (false: a fixed budget)
     stale_s: float = 5.0  # a RADIO_STATUS older than this is ignored, as ArduPilot does
     rssi_min: int | None = None  # below this local RSSI (0..254, SiK scale) slow down as for a half-full buffer
     max_slowdown_ms: int = 2000  # ArduPilot's cap on stream_slowdown_ms
@@ -32,6 +35,10 @@ class RadioConfig:
         if self.max_slowdown_ms <= 0:
             raise ValueError(f"radio.max_slowdown_ms: must be > 0, got {self.max_slowdown_ms!r}")
         return self
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "RadioConfig":
+        return from_dict(cls, "uplink.radio", d)
 
 
 class RadioStatusAdapter:
@@ -51,11 +58,13 @@ class RadioStatusAdapter:
         self.last_update: float | None = None
         self.txbuf: int | None = None
         self.rssi: int | None = None
+        self.updates = 0  # RADIO_STATUS messages taken
 
     def update(self, txbuf: int, rssi: int | None = None, now: float | None = None) -> None:
         c = self.config
         self.last_update = self._clock() if now is None else now
         self.txbuf, self.rssi = int(txbuf), rssi
+        self.updates += 1
         weak = c.rssi_min is not None and rssi is not None and rssi < c.rssi_min
         if txbuf < 20 and self.slowdown_ms < c.max_slowdown_ms:
             self.slowdown_ms += 60
