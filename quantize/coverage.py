@@ -14,29 +14,9 @@ from pathlib import Path
 
 import onnx
 
-__all__ = ["int8_coverage", "REASONS"]
+from quantize.ops import rule
 
-# Why an op type stays FP32 on ORT's CPU EP (from the QDQ fusion rules).
-REASONS = {
-    "Selu": "no INT8 Selu kernel on the CPU EP (not in any QDQ fusion rule): runs FP32 between DQ and Q",
-    "ConvTranspose": "no fused INT8 ConvTranspose on the CPU EP (only in the XNNPACK EP): runs FP32",
-    "Slice": "crop left in the graph; kept in the precision of its producer",
-    "Conv": "Q/DQ did not fuse: the node was excluded, or int8 (S8S8) activations on x86 where only a "
-            "single-consumer tensor is converted to uint8 (use a U8S8 preset)",
-    "FusedConv": "Q/DQ did not fuse: excluded, or S8S8 activations on x86 (use a U8S8 preset)",
-    "Add": "inputs not both 8-bit in one type (S8S8 fan-out on x86, or an excluded producer)",
-    "Concat": "an input is FP32 (S8S8 fan-out on x86, or an excluded producer)",
-    "DepthToSpace": "layout op between FP32 tensors",
-    "Transpose": "layout op between FP32 tensors (around a node that stayed FP32)",
-}
-# Ops that execute on 8-bit data (fused QLinear kernels, or data movement on uint8).
-_INT8_KERNELS = {"QLinearConv", "QLinearAdd", "QLinearMul", "QLinearConcat", "QLinearMatMul", "QGemm",
-                 "QLinearAveragePool", "QLinearGlobalAveragePool", "QLinearSigmoid", "QLinearLeakyRelu",
-                 "QLinearSoftmax", "ConvInteger", "MatMulInteger", "DynamicQuantizeLinear"}
-_CONVERSIONS = {"QuantizeLinear", "DequantizeLinear"}
-_LAYOUT = {"Transpose", "Reshape", "DepthToSpace", "SpaceToDepth", "MaxPool", "Resize", "Squeeze", "Unsqueeze",
-           "ReorderInput", "ReorderOutput", "Slice", "Gather", "Identity", "Flatten"}
-
+__all__ = ["int8_coverage"]
 
 def _elem_types(model: onnx.ModelProto) -> dict[str, int]:
     """Element type of every tensor. ORT's contrib ops (NHWC QLinearConv, NCHWc) have no ONNX
@@ -54,13 +34,13 @@ def _elem_types(model: onnx.ModelProto) -> dict[str, int]:
             t = types.get(n.input[2], T.UINT8) if len(n.input) > 2 and n.input[2] else T.UINT8
         elif op == "DequantizeLinear":
             t = T.FLOAT
-        elif op in _INT8_KERNELS:
+        elif rule(op).int8_kernel:
             t = T.UINT8
             # the output zero point is the last input of QLinear* ops
             zp = n.input[-1] if n.op_type in ("QLinearConv", "QLinearAdd", "QLinearMul") else None
             if zp and zp in types:
                 t = types[zp]
-        elif op in _LAYOUT and n.input and n.input[0] in types:
+        elif rule(op).layout and n.input and n.input[0] in types:
             t = types[n.input[0]]
         else:
             t = types.get(n.output[0], T.FLOAT) if n.output else T.FLOAT
@@ -83,11 +63,11 @@ def int8_coverage(model_path: str | Path, threads: int = 2) -> dict:
     int8_nodes, fp32_nodes, conv_nodes = [], [], []
     for n in model.graph.node:
         op = n.op_type
-        if op in _CONVERSIONS:
+        if rule(op).conversion:
             conv_nodes.append(n.name)
-        elif op in _INT8_KERNELS:
+        elif rule(op).int8_kernel:
             int8_nodes.append((op, n.name))
-        elif op in _LAYOUT:
+        elif rule(op).layout:
             if types.get(n.input[0]) in u8:
                 int8_nodes.append((op, n.name))
             elif op not in ("ReorderInput", "ReorderOutput"):
@@ -101,6 +81,6 @@ def int8_coverage(model_path: str | Path, threads: int = 2) -> dict:
         "int8_nodes": len(int8_nodes), "fp32_nodes": len(fp32_nodes), "qdq_conversion_nodes": len(conv_nodes),
         "int8_share": round(len(int8_nodes) / compute, 4) if compute else 0.0,
         "int8_by_op": dict(int8_by_op.most_common()), "fp32_by_op": dict(fp32_by_op.most_common()),
-        "fp32_reasons": {op: REASONS.get(op, "no INT8 kernel for this op on the CPU EP") for op in fp32_by_op},
+        "fp32_reasons": {op: rule(op).fp32_reason for op in fp32_by_op},
         "fp32_node_names": {op: [name for o, name in fp32_nodes if o == op][:20] for op in fp32_by_op},
     }

@@ -29,6 +29,8 @@ import numpy as np
 import onnx
 from onnx import helper, numpy_helper
 
+from quantize.ops import rule
+
 __all__ = ["selu_sites", "fit_slope", "approximate_selu", "SELU_ALPHA", "SELU_GAMMA"]
 
 SELU_ALPHA = 1.67326319217681884765625   # ONNX Selu defaults
@@ -130,8 +132,6 @@ def _code_histograms(model: onnx.ModelProto, sites: list[dict], inputs, input_na
     return hist
 
 
-# Ops that only move values: ORT runs them on the codes when their DQ and Q match (DropQDQ).
-_DATA_MOVEMENT = {"Slice", "Reshape", "Transpose", "Squeeze", "Unsqueeze", "Flatten", "Identity"}
 
 
 def _set_zero_point(g, q_name: str, zero: int, dtype, new_name: str) -> None:
@@ -164,7 +164,7 @@ def _set_zero_point(g, q_name: str, zero: int, dtype, new_name: str) -> None:
                 continue
             dq.input[2] = new_name
             for op in consumers[dq.output[0]]:
-                after = consumers[op.output[0]] if op.op_type in _DATA_MOVEMENT else []
+                after = consumers[op.output[0]] if rule(op.op_type).drop_qdq else []
                 if after and all(n.op_type == "QuantizeLinear" and len(n.input) > 2 and params(n) == old for n in after):
                     todo += after
 

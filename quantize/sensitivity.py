@@ -17,13 +17,9 @@ from pathlib import Path
 import numpy as np
 import onnx
 
+from quantize.ops import rule
+
 __all__ = ["output_sqnr_db", "node_sensitivity"]
-
-# Ops whose INT8 form does arithmetic on the codes (data movement such as DepthToSpace or
-# Transpose adds no rounding: keeping one FP32 only adds conversions).
-_WITH_ARITHMETIC = {"Conv", "Add", "Mul", "Concat", "MatMul", "Gemm", "AveragePool", "GlobalAveragePool",
-                    "Sigmoid", "LeakyRelu", "Resize"}
-
 
 def output_sqnr_db(reference: list[np.ndarray], outputs: list[np.ndarray]) -> float:
     """10 log10(signal / error) over all inputs (inf when equal)."""
@@ -139,7 +135,7 @@ def node_sensitivity(float_path: str | Path, int8_path: str | Path, inputs, quan
     op_type = {n.name: n.op_type for n in float_model.graph.node}
     ranking = []
     for name in sorted(quantized, key=[n.name for n in float_model.graph.node].index):
-        if op_type[name] not in _WITH_ARITHMETIC:
+        if not rule(op_type[name]).rounds:  # data movement adds no rounding (quantize.ops)
             continue
         m = _excluded_like_ort(qdq, float_model, name, quantized)
         if m is None:

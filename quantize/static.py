@@ -14,15 +14,14 @@ from pathlib import Path
 import onnx
 
 from quantize.calibration import ArrayReader
+from quantize.ops import op_types
 from quantize.presets import QuantPreset
 
 __all__ = ["QuantizationError", "INT8_OP_TYPES", "CALIBRATION_METHODS", "calibration_options",
            "preprocess_for_quantization", "quantize_model"]
 
-# Ops the x86/ARM CPU EP fuses into QLinear* kernels or runs directly on 8-bit data once the
-# Q/DQ around them are dropped (qdq_selector_action_transformer.cc).
-INT8_OP_TYPES = ("Conv", "Add", "Mul", "Concat", "DepthToSpace", "MaxPool", "Resize", "Reshape", "Transpose", "Slice",
-                 "AveragePool", "GlobalAveragePool", "Sigmoid", "LeakyRelu", "Relu", "Clip", "MatMul", "Gemm")
+# The op types quantize_static is given (quantize.ops: the ones the CPU EP runs on 8-bit data).
+INT8_OP_TYPES = tuple(sorted(op_types(quantize=True)))
 
 
 class QuantizationError(RuntimeError):
