@@ -25,6 +25,7 @@ from export.onnx_export import (
 )
 from export.parity import ARGMAX_AGREEMENT_MIN, compare_logits, onnx_logits, torch_logits
 from export.rewrites import apply_rewrites
+from quantize.gated import SELU_MODES  # --selu (quantize.gated: what each mode does)
 
 __all__ = ["ExportOptions", "GateFailed", "run_export", "FP32_REWRITES", "INT8_REWRITES", "REWRITE_TOLERANCE",
            "SELU_MODES"]
@@ -42,10 +43,6 @@ INT8_REWRITES = ["fold_crop_into_convtranspose", "fuse_separable", "convtranspos
                  "relu_before_data_movement"]
 # Rewrites only reorder float sums; the bound is relative to the largest logit.
 REWRITE_TOLERANCE = 1e-4
-# INT8 SELU: "approx" turns each SELU island into a fitted uint8 lookup (quantize.selu_approx,
-# ~1.7x faster INT8), "exact" keeps ORT's float Selu between Q/DQ, "auto" takes the approximation
-# only where the accuracy gate can accept it (--val given) and falls back to exact when it fails.
-SELU_MODES = ("auto", "approx", "exact")
 
 
 class GateFailed(RuntimeError):
@@ -251,18 +248,15 @@ def _op_counts(model: onnx.ModelProto) -> dict[str, int]:
 
 def _int8_stage(opts, meta, model, raw, x_check, raw_ref, input_size, batch, feed, report, failures,
                 latency_models, log) -> None:
-    """Quantize, then check the accuracy gate. With ``--selu auto`` the first attempt approximates
-    SELU, and a failing gate first drops the approximation. While the gate still fails and
-    ``--auto-exclude`` allows, keep the next quantized node in FP32, ranked by measured sensitivity
-    (quantize.sensitivity: logits SQNR gained with that node alone in FP32, on calibration
-    images), and check again.
-    Calibration runs once (its tensor ranges are cached); the best attempt is shipped."""
+    """Quantize behind the accuracy gate (quantize.gated: SELU approximation first with ``--selu
+    auto``, then nodes kept FP32 by measured sensitivity up to ``--auto-exclude``), ship the best
+    attempt, and report it: coverage, per-layer error, parity against FP32, the gate's verdict."""
     from edge.onnx_session import make_session
     from quantize.calibration import load_calibration_images
     from quantize.coverage import int8_coverage
+    from quantize.gated import passes_gate, quantize_gated
     from quantize.layer_error import layer_errors
     from quantize.presets import get_preset
-    from quantize.static import quantize_model
 
     preset = get_preset(opts.preset)
     calib = load_calibration_images(opts.calib, opts.calib_count, input_size, exclude=_held_out_names(opts))
@@ -277,96 +271,32 @@ def _int8_stage(opts, meta, model, raw, x_check, raw_ref, input_size, batch, fee
     report["rewrites_int8_source"] = rw
     int8_path = opts.outdir / "model.int8.onnx"
     fp32_path = opts.outdir / "model.onnx"
-    excluded = list(opts.exclude_nodes)
-    attempts: list[dict] = []
-    fp32_acc: dict | None = None
-    sensitivity: dict | None = None     # measured once, when the gate first fails
-    ranked: list[dict] = []
-    approx = opts.selu == "approx" or (opts.selu == "auto" and opts.val is not None)
-    if opts.selu == "auto" and not approx:
+    if opts.selu == "auto" and opts.val is None:
         log("int8: SELU kept exact: the SELU approximation is only taken where the accuracy gate can accept it "
             "(give --val, or --selu approx)")
+    int8_props = build_metadata(meta, input_size, "int8")
     with tempfile.TemporaryDirectory(prefix="edge-export-") as td:
         td = Path(td)
         src = save_model(src_model, td / "int8-source.onnx")
-        pre, cache = td / "int8-source.pre.onnx", td / "calibration-ranges.json"
-        while True:
-            k = len(attempts)
-            out_k = td / f"model.int8.{k}.onnx"
-            qinfo = quantize_model(src, out_k, calib, preset, nodes_to_exclude=excluded, preprocessed=pre,
-                                   calibration_method=opts.calib_method, percentile=opts.calib_percentile,
-                                   calibration_cache=cache)
-            if approx:
-                from quantize.selu_approx import approximate_selu
-                qinfo["selu_approximation"] = approximate_selu(out_k, out_k, calib)
-            qinfo["selu"] = "approx" if approx else "exact"
-            q = onnx.load(str(out_k))
-            extra_meta = {"quantization_preset": preset.name}
-            if approx:
-                extra_meta["selu_approximation"] = "leakyrelu-fitted"
-            set_metadata(q, build_metadata(meta, input_size, "int8") | extra_meta)
-            onnx.checker.check_model(q)
-            save_model(q, out_k)
-            acc = None
-            if opts.val is not None:
-                if fp32_acc is None:
-                    fp32_acc = _evaluate(opts, fp32_path, batch, td, "fp32")
-                acc = _evaluate(opts, out_k, batch, td, "int8")
-            drop = round(fp32_acc["iou"] - acc["iou"], 3) if acc else None
-            att = {"excluded": list(excluded), "int8_iou": acc["iou"] if acc else None, "text_iou_drop_points": drop,
-                   "passed": None if acc is None else drop <= opts.max_iou_drop, "path": out_k, "qinfo": qinfo,
-                   "accuracy": acc}
-            attempts.append(att)
-            if acc is not None:
-                log(f"int8 attempt {k + 1}: SELU {qinfo['selu']}, {len(excluded)} node(s) kept FP32"
-                    f"{' (' + ', '.join(excluded) + ')' if excluded else ''}: text IoU {acc['iou']:.2f} % "
-                    f"(drop {drop:.2f} points)")
-            if approx and opts.selu == "auto" and att["passed"] is False:
-                log("int8: the SELU approximation fails the accuracy gate; quantizing again with exact SELU")
-                att["next"] = {"selu": "exact"}
-                approx = False
-                continue
-            added = len(excluded) - len(opts.exclude_nodes)
-            if acc is None or att["passed"] or added >= opts.auto_exclude:
-                break
-            if sensitivity is None:
-                from quantize.sensitivity import node_sensitivity
-                log("int8: accuracy gate fails; measuring which quantized node costs the logits most "
-                    "(each kept FP32 alone, on calibration images)")
-                step = max(1, len(calib) // 4)
-                sensitivity = node_sensitivity(pre, out_k, calib[::step][:4], qinfo["op_types_quantized"],
-                                               excluded=excluded)
-                ranked = [r for r in sensitivity["ranking"] if r["gain_db"] > 0]
-            pick = next((r for r in ranked if r["node"] not in excluded), None)
-            if pick is None:
-                break
-            att["next"] = pick
-            log(f"int8: keeping {pick['node']} ({pick['op_type']}) FP32: INT8 logits SQNR "
-                f"{sensitivity['baseline_sqnr_db']} -> {pick['sqnr_db']} dB with it in FP32 alone")
-            excluded.append(pick["node"])
-        # Ship the first passing attempt, else the one with the smallest drop (fewest exclusions on ties).
-        best = next((a for a in attempts if a["passed"]), None) or min(
-            attempts, key=lambda a: (a["text_iou_drop_points"] if a["text_iou_drop_points"] is not None else 0.0,
-                                     len(a["excluded"])))
+        gated = quantize_gated(
+            src, td, calib, preset, float_path=fp32_path, stamp=lambda q, extra: set_metadata(q, int8_props | extra),
+            evaluate=(lambda path, label: _evaluate(opts, path, batch, td, label)) if opts.val is not None else None,
+            selu=opts.selu, exclude_nodes=opts.exclude_nodes, auto_exclude=opts.auto_exclude,
+            max_iou_drop=opts.max_iou_drop, calib_method=opts.calib_method, calib_percentile=opts.calib_percentile,
+            log=log)
+        attempts, best = gated.attempts, gated.best
         save_model(onnx.load(str(best["path"])), int8_path)  # atomic, one-line error on a full disk
         # Per-layer error of the shipped model on a few real inputs (augmented models output every
         # tensor: memory).
         try:
-            le = layer_errors(pre, int8_path, calib[: min(4, len(calib))],
+            le = layer_errors(gated.preprocessed, int8_path, calib[: min(4, len(calib))],
                               quantized_op_types=best["qinfo"]["op_types_quantized"], excluded=best["excluded"])
         except Exception as e:  # debugging aid: never fails the export
             le = {"error": f"{type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}"}
     report["selu_mode"] = opts.selu
     report["int8"] = {"path": str(int8_path), "size_mb": _file_mb(int8_path), **best["qinfo"]}
     if opts.val is not None and (opts.auto_exclude or len(attempts) > 1):
-        report["int8"]["auto_exclude"] = {
-            "max_nodes": opts.auto_exclude, "chosen_attempt": attempts.index(best) + 1,
-            **({"sensitivity": {"baseline_sqnr_db": sensitivity["baseline_sqnr_db"], "images": sensitivity["images"],
-                                "top": sensitivity["ranking"][:8]}} if sensitivity else {}),
-            "attempts": [{"selu": a["qinfo"]["selu"], "excluded": a["excluded"], "int8_iou": a["int8_iou"],
-                          "text_iou_drop_points": a["text_iou_drop_points"], "passed": a["passed"],
-                          **({"then_exact_selu": True} if a.get("next") == {"selu": "exact"} else
-                             {"then_excluded": a["next"]} if "next" in a else {})} for a in attempts]}
+        report["int8"]["auto_exclude"] = gated.report(opts.auto_exclude)
     report["layer_error"] = le
     log(f"wrote {int8_path} ({report['int8']['size_mb']} MB)")
     report["coverage"] = int8_coverage(int8_path)
@@ -384,10 +314,10 @@ def _int8_stage(opts, meta, model, raw, x_check, raw_ref, input_size, batch, fee
         report["accuracy"] = {"skipped": "no --val folder given: the INT8 accuracy gate did not run"}
         log("warning: no --val folder given: the INT8 accuracy gate did not run")
         return
-    res = {"fp32": fp32_acc, "int8": best["accuracy"]}
+    res = {"fp32": gated.fp32_accuracy, "int8": best["accuracy"]}
     drop = best["text_iou_drop_points"]
     acc = {"folder": str(opts.val), "ids": opts.val_ids, **res, "text_iou_drop_points": drop,
-           "max_iou_drop": opts.max_iou_drop, "passed": drop <= opts.max_iou_drop}
+           "max_iou_drop": opts.max_iou_drop, "passed": passes_gate(drop, opts.max_iou_drop)}
     report["accuracy"] = acc
     log(f"accuracy: text IoU fp32 {res['fp32']['iou']:.2f} %, int8 {res['int8']['iou']:.2f} % "
         f"(drop {drop:.2f} points, limit {opts.max_iou_drop})")
