@@ -76,9 +76,6 @@ class CameraStats:
     source_kind: str = ""
     _recent: deque = field(default_factory=lambda: deque(maxlen=64), repr=False)
 
-    def as_dict(self) -> dict:
-        return {k: v for k, v in self.__dict__.items() if not k.startswith("_")}
-
 
 def classify_source(source: str | int) -> tuple[str, str | int]:
     """Return (kind, normalized source), kind in {"v4l2", "url", "gstreamer", "file"}."""

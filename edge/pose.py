@@ -16,7 +16,6 @@ from __future__ import annotations
 import bisect
 import math
 import threading
-from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -216,10 +215,6 @@ class PoseBuffer:
             starts = [s.times[0] for s in (self._att, self._ned, self._geo) if s.times]
             ends = [s.times[-1] for s in (self._att, self._ned, self._geo) if s.times]
         return (min(starts), max(ends)) if starts else None
-
-    def latest_time(self) -> float | None:
-        r = self.time_range()
-        return None if r is None else r[1]
 
     def at(self, t: float) -> Pose | None:
         """The interpolated pose at ``t``; None when no stream has any sample."""
