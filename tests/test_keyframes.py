@@ -265,6 +265,20 @@ def test_pose_only_trigger_falls_back_to_vision_when_telemetry_is_lost():
     assert any(r.startswith("fallback_") and f >= 40 for f, r in reasons)
 
 
+def test_keyframes_carry_the_cameras_frame_index_apart_from_the_selectors_count():
+    """A camera that drops frames: frame counts what the selector was given, source_frame is the
+    capture's own index, and the two drift apart."""
+    tex = texture(8)
+    sel = KeyframeSelector(SelectorConfig(mode="quality", fps=25))
+    out = []
+    for i in range(120):
+        out += sel.push(pan(tex, i, speed=4), i / 25, None, source_frame=3 * i)  # two of three dropped
+    out += sel.finish()
+    assert len(out) >= 2
+    assert all(k.source_frame == 3 * k.frame for k in out)
+    assert out[-1].to_dict()["source_frame"] == 3 * out[-1].frame
+
+
 @pytest.mark.parametrize("new_content_only", [True, False])
 def test_a_cut_is_not_answered_with_a_frame_from_before_it(new_content_only):
     # Scene A (sharp) until frame 19, a cut to scene B (softer) at 20, where the V-SLAM

@@ -79,7 +79,7 @@ class SelectorLoop(Worker):
                 if self.camera.stats.dropped > seen_dropped:
                     seen_dropped = self.camera.stats.dropped
                     self.on_drops()
-                kfs = self.selector.push(f.image, f.t, self.pose_at(f.t))
+                kfs = self.selector.push(f.image, f.t, self.pose_at(f.t), source_frame=f.index)
                 now = time.monotonic()
                 self.frames += 1
                 self.last_frame_mono = now

@@ -88,6 +88,7 @@ class LastKeyframe:
     score: float = 0.0
     pose: bool = False
     image_index: int | None = None  # the CAMERA_IMAGE_CAPTURED index, when MAVLink is on
+    source_frame: int | None = None  # the camera's own frame index (differs from frame once frames drop)
 
 
 @dataclass

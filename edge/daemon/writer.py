@@ -98,6 +98,6 @@ class KeyframeWriter(Worker):
         if cam is not None:
             cam.image_captured(kf.t, kf.pose, file_url=f"outbox:{res.id}", ok=res.stored)
         self.last = LastKeyframe(frame=kf.frame, id=res.id, score=round(float(priority), 4), pose=kf.pose is not None,
-                                 image_index=meta.get("image_index"))
+                                 image_index=meta.get("image_index"), source_frame=kf.source_frame)
         log.info("daemon: keyframe frame %d (%s, score %.3f) → outbox %s%s", kf.frame, kf.base_reason,
                  priority, res.id, "" if kf.pose is not None else " (no pose)")

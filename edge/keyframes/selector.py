@@ -118,7 +118,11 @@ class SelectorConfig:
 
 @dataclass
 class Keyframe:
-    frame: int  # index of the selected frame in the stream
+    # The selector's own count of frames pushed (0-based) at the selected frame: windows and
+    # base_frame / emitted_at count in it. It is the camera's frame index only while the camera
+    # drops nothing; ``source_frame`` is the source's own index (the camera's, the video's), when
+    # the caller gave it.
+    frame: int
     t: float
     mode: str
     base_frame: int
@@ -134,6 +138,7 @@ class Keyframe:
     evaluated: int  # frames that went through the model for this window
     image: np.ndarray | None = field(default=None, repr=False)
     base_image: np.ndarray | None = field(default=None, repr=False)  # the base keyframe's frame, when held
+    source_frame: int | None = None  # the capture's index (edge.camera.Frame.index) given to push()
 
     @property
     def latency_frames(self) -> int:
@@ -161,6 +166,7 @@ class _Entry:
     brightness: float
     half: np.ndarray | None = None  # the frame at half size, when push made one (the model may start from it)
     layout: np.ndarray | None = None  # see layout(), for the new-content test
+    source_frame: int | None = None
 
 
 class KeyframeSelector:
@@ -224,8 +230,10 @@ class KeyframeSelector:
         """Frames after its base keyframe by which any keyframe is emitted."""
         return 0 if self.config.mode == "base" else max_after(self.config.max_window)
 
-    def push(self, frame_bgr: np.ndarray, t: float, pose: Pose | None = None) -> list[Keyframe]:
-        """Feed one BGR frame (HxWx3 uint8; grey HxW is accepted) taken at time ``t`` seconds."""
+    def push(self, frame_bgr: np.ndarray, t: float, pose: Pose | None = None,
+             source_frame: int | None = None) -> list[Keyframe]:
+        """Feed one BGR frame (HxWx3 uint8; grey HxW is accepted) taken at time ``t`` seconds;
+        ``source_frame``: the frame's index in its source (camera, video), carried into the keyframe."""
         if frame_bgr is None or frame_bgr.ndim not in (2, 3) or frame_bgr.size == 0:
             raise ValueError(f"push: expected an HxWx3 image, got {None if frame_bgr is None else frame_bgr.shape}")
         if frame_bgr.ndim == 2:
@@ -257,7 +265,7 @@ class KeyframeSelector:
         bright = brightness_raw(q112, cfg.brightness)
         self._tock("brightness", s)
 
-        self._buffer.append(_Entry(idx, float(t), frame_bgr, pose, blur, bright, half, lay))
+        self._buffer.append(_Entry(idx, float(t), frame_bgr, pose, blur, bright, half, lay, source_frame))
         if self.on_frame is not None:
             self.on_frame(
                 {"index": idx, "t": float(t), "blur": blur, "brightness": bright, "base": reason,
@@ -384,7 +392,7 @@ class KeyframeSelector:
             frame=e.index, t=e.t, mode=self.config.mode, base_frame=win.base, base_reason=reason,
             window=(win.lo, win.hi), sc_quality=quality, sc_semantic=sem, text_fraction=frac,
             blur=e.blur, brightness=e.brightness, pose=e.pose, emitted_at=self._index,
-            evaluated=evaluated, image=e.image, base_image=base_image,
+            evaluated=evaluated, image=e.image, base_image=base_image, source_frame=e.source_frame,
         )
 
     # -- reporting -----------------------------------------------------------------------------

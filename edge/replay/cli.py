@@ -148,7 +148,6 @@ def main(argv: list[str] | None = None) -> int:
     def emit(kfs) -> None:
         for k in kfs:
             d = k.to_dict()
-            d["source_frame"] = source_index[k.frame]
             ok, buf = cv2.imencode(".jpg", k.image, [cv2.IMWRITE_JPEG_QUALITY, args.jpeg_quality])
             if not ok:
                 raise OSError(f"cannot encode keyframe {k.frame}")
@@ -164,7 +163,7 @@ def main(argv: list[str] | None = None) -> int:
         for i, t, img in rec.frames(realtime=args.realtime, limit=args.limit):
             pose = poses.at(t, args.time_offset) if poses is not None else None
             source_index.append(i)
-            emit(selector.push(img, t, pose))
+            emit(selector.push(img, t, pose, source_frame=i))
             if keep is not None:
                 keep.append((len(source_index) - 1, t, img, pose))
             n += 1
