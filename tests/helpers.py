@@ -29,11 +29,20 @@ from typing import TYPE_CHECKING
 if TYPE_CHECKING:
     import numpy as np
 
-# numpy, cv2, pytest and edge are imported where used: the writer runs as a script, 50 times
+import pytest
+
+# numpy, cv2 and edge are imported where used: the writer runs as a script, 50 times
 # in the kill -9 test, and must start fast.
 
 REPO = Path(__file__).resolve().parents[1]
 MOSQUITTO = shutil.which("mosquitto") or ("/usr/sbin/mosquitto" if os.path.exists("/usr/sbin/mosquitto") else None)
+
+
+def need_file(path: Path) -> Path:
+    """``path`` (under the ``shared_data`` fixture's folder), or skip the test when it is absent."""
+    if not path.exists():
+        pytest.skip(f"shared data not present: {path}")
+    return path
 
 
 def free_port() -> int:
@@ -349,7 +358,6 @@ def make_red_text_model(path: Path, width: int = 128, height: int = 64, metadata
     ≤ 0 on grey/white/black, against a constant 0.5 background logit.
     """
     import numpy as np
-    import pytest
 
     onnx = pytest.importorskip("onnx")
     from onnx import TensorProto, helper

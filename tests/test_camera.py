@@ -14,14 +14,9 @@ import pytest
 
 from edge.camera import Camera, CameraError, classify_source
 
-DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
-MOTION = DATA / "videos" / "pexels_sample_video_for_motion.mp4"
+from helpers import need_file
 
-
-def _need(path: Path) -> Path:
-    if not path.exists():
-        pytest.skip(f"shared data not present: {path}")
-    return path
+MOTION = "videos/pexels_sample_video_for_motion.mp4"
 
 
 @pytest.fixture()
@@ -107,9 +102,9 @@ def test_slow_consumer_drops_oldest_not_newest(short_video):
     assert cam.stats.captured == cam.stats.delivered + cam.stats.dropped + len(cam._buf)
 
 
-def test_stream_reconnects_with_backoff(tmp_path):
+def test_stream_reconnects_with_backoff(tmp_path, shared_data):
     """An HTTP stream that ends is reopened; frames keep coming and the reconnect is counted."""
-    video = _need(MOTION)
+    video = need_file(shared_data / MOTION)
     handler = functools.partial(http.server.SimpleHTTPRequestHandler, directory=str(video.parent))
     handler.log_message = lambda *a, **k: None
     server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), handler)

@@ -26,12 +26,11 @@ import pytest
 from edge.daemon.config import ConfigError, load_config, parse_config, preflight
 from edge.daemon.logs import setup_logging
 from edge.sdnotify import Notifier, watchdog_interval
-from helpers import NotifySocket, free_udp_port
+from helpers import NotifySocket, free_udp_port, need_file
 
 REPO = Path(__file__).resolve().parents[1]
-DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
-VIDEO = DATA / "videos" / "pexels_sample_video_for_text.mp4"
-TLOG = DATA / "mavlink_logs" / "dronekit_flight_replay_flight.tlog"
+VIDEO = "videos/pexels_sample_video_for_text.mp4"
+TLOG = "mavlink_logs/dronekit_flight_replay_flight.tlog"
 
 
 @pytest.fixture(scope="module")
@@ -164,9 +163,8 @@ def test_logs_carry_syslog_priority_prefixes():
 # -- end to end --------------------------------------------------------------------------------
 
 @pytest.mark.slow
-def test_end_to_end_video_and_replayed_flight(tmp_path, model_path):
-    if not VIDEO.is_file() or not TLOG.is_file():
-        pytest.skip(f"shared data not present ({VIDEO.name}, {TLOG.name})")
+def test_end_to_end_video_and_replayed_flight(tmp_path, model_path, shared_data):
+    video, tlog = need_file(shared_data / VIDEO), need_file(shared_data / TLOG)
     from edge.mavlink import mavlink
     from edge.mavlink.ground_station import GroundStation
     from edge.mavlink.recorded_autopilot import RecordedAutopilot
@@ -176,7 +174,7 @@ def test_end_to_end_video_and_replayed_flight(tmp_path, model_path):
     status_file = tmp_path / "status.json"
     cfg_text = f"""
 [camera]
-source = "{VIDEO}"
+source = "{video}"
 [model]
 path = "{model_path}"
 [selection]
@@ -200,7 +198,7 @@ threads = 1
                                 stdout=log_file, stderr=subprocess.STDOUT)
     env_watchdog_pid = proc.pid  # noqa: F841  (WATCHDOG_PID unset: the interval applies to the child)
     # Test autopilot: the real flight, airborne part (from 490 s), over UDP loopback.
-    autopilot = RecordedAutopilot(TLOG, f"udpout:127.0.0.1:{port}", start_s=490, duration_s=60).start()
+    autopilot = RecordedAutopilot(tlog, f"udpout:127.0.0.1:{port}", start_s=490, duration_s=60).start()
     # Test ground station: records what the camera component (100) sends.
     gs = GroundStation(f"udpout:127.0.0.1:{port}", hello_s=0.5).start()
 
@@ -229,7 +227,7 @@ threads = 1
         assert r.returncode == 0 and "running" in r.stdout and "telemetry  ok" in r.stdout
         # SIGHUP: a live change applies; a camera change is refused with the reason.
         cfg.write_text(cfg_text.replace("max_window = 30", "max_window = 24")
-                       .replace(f'source = "{VIDEO}"', f'source = "{VIDEO}"\nloop = true'))
+                       .replace(f'source = "{video}"', f'source = "{video}"\nloop = true'))
         proc.send_signal(signal.SIGHUP)
         time.sleep(1.5)
         assert fake.has("READY", "1") and fake.has("WATCHDOG", "1")

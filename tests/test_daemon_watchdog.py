@@ -7,28 +7,24 @@ import functools
 import http.server
 import threading
 import time
-from pathlib import Path
 
-import pytest
 
 from edge.daemon.config import parse_config
 from edge.daemon.service import Daemon
 from edge.sdnotify import Notifier
 
-from helpers import NotifySocket
+from helpers import NotifySocket, need_file
 
-DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
-MOTION = DATA / "videos" / "pexels_sample_video_for_motion.mp4"
+MOTION = "videos/pexels_sample_video_for_motion.mp4"
 
 
-def test_watchdog_only_while_frames_flow(tmp_path, monkeypatch):
-    if not MOTION.is_file():
-        pytest.skip(f"shared data not present: {MOTION}")
-    handler = functools.partial(http.server.SimpleHTTPRequestHandler, directory=str(MOTION.parent))
+def test_watchdog_only_while_frames_flow(tmp_path, monkeypatch, shared_data):
+    motion = need_file(shared_data / MOTION)
+    handler = functools.partial(http.server.SimpleHTTPRequestHandler, directory=str(motion.parent))
     handler.log_message = lambda *a, **k: None
     server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), handler)
     threading.Thread(target=server.serve_forever, daemon=True).start()
-    url = f"http://127.0.0.1:{server.server_address[1]}/{MOTION.name}"
+    url = f"http://127.0.0.1:{server.server_address[1]}/{motion.name}"
     cfg = parse_config({
         "camera": {"source": url, "buffer": 4, "backoff_max_s": 0.5},
         "selection": {"mode": "quality"},       # no model needed for this

@@ -17,7 +17,6 @@ from mininet.data.icdar2015 import IGNORE_INDEX, IcdarFolder
 from mininet.data.synthtext import (Background, SynthTextConfig, SynthTextGenerator, find_fonts,
                                     load_backgrounds, load_vocabulary)
 
-SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 
 
 def textured_backgrounds(n=3, size=(400, 300)):
@@ -230,11 +229,13 @@ def test_mixture_is_deterministic_and_respects_weights(tmp_path, generator):
         build_source({"kind": "imagenet"})
 
 
-@pytest.mark.skipif(not (SHARED / "icdar2015_words_train").is_dir(), reason="shared data not present")
-def test_generator_on_shared_data():
+def test_generator_on_shared_data(shared_data):
+    from helpers import need_file
+
+    words = need_file(shared_data / "icdar2015_words_train")
     g = SynthTextGenerator.from_paths(
-        [{"kind": "images", "path": str(SHARED / "drone_aerial_brighton_beach" / "images_2000px")}],
-        words_dir=SHARED / "icdar2015_words_train", words_limit=300,
+        [{"kind": "images", "path": str(shared_data / "drone_aerial_brighton_beach" / "images_2000px")}],
+        words_dir=words, words_limit=300,
         config=SynthTextConfig(size=(512, 256)))
     # words_limit keeps only the first 300 crops and transcriptions (validation images' words out)
     assert 250 < len(g.vocabulary) <= 300 and 100 < len(g.word_crops) <= 300

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -15,9 +14,8 @@ from mininet.cli_eval import main as eval_main
 from mininet.data.icdar2015 import IGNORE_INDEX, parse_id_ranges, rasterize_words, read_icdar_gt
 from mininet.evaluation import SegmentationMetrics, evaluate_folder, paired_iou_difference
 from mininet.models import MiniNet
-from helpers import make_icdar_folder
+from helpers import make_icdar_folder, need_file
 
-SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 
 
 class ConstantText(nn.Module):
@@ -214,9 +212,9 @@ def test_id_ranges():
         parse_id_ranges("5-1")
 
 
-@pytest.mark.skipif(not (SHARED / "icdar2015" / "gt").is_dir(), reason="shared ICDAR 2015 data not present")
-def test_real_icdar_images_all_text_model():
-    res = evaluate_folder(ConstantText(), SHARED / "icdar2015", (128, 64), ids={1, 2, 3})
+def test_real_icdar_images_all_text_model(shared_data):
+    need_file(shared_data / "icdar2015" / "gt")
+    res = evaluate_folder(ConstantText(), shared_data / "icdar2015", (128, 64), ids={1, 2, 3})
     assert res["images"] == 3 and res["recall"] == pytest.approx(100.0)
     assert 0 < res["precision"] < 20  # incidental text covers a small part of a frame
 

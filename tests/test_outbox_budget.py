@@ -4,7 +4,6 @@
 from __future__ import annotations
 
 import threading
-from pathlib import Path
 import time
 
 import numpy as np
@@ -17,7 +16,7 @@ from edge.outbox.imaging import ReencodeError, fit_to_cap
 from edge.outbox.transports import Transport
 from edge.outbox.transports.http import HTTPConfig, HTTPTransport
 
-from helpers import Ground, free_port, ground_db, jpeg
+from helpers import Ground, free_port, ground_db, jpeg, need_file
 
 
 class FakeClock:
@@ -232,16 +231,13 @@ def test_budget_holds_at_the_receiver_over_30_s(tmp_path):
     assert total / span <= 1.05 * rate + (burst + biggest) / span
 
 
-TLOG = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "mavlink_logs" / "dronekit_flight_replay_flight.tlog"
-
-
-@pytest.mark.skipif(not TLOG.exists(), reason=f"real flight log not found at {TLOG} (shared data absent)")
-def test_real_flight_radio_status_replay():
+def test_real_flight_radio_status_replay(shared_data):
     """RADIO_STATUS from a real ArduCopter flight (SiK radio): a healthy buffer is never throttled,
     and an RSSI floor above the link's weak moments slows the budget during them."""
     from pymavlink import mavutil
 
-    conn = mavutil.mavlink_connection(str(TLOG))
+    tlog = need_file(shared_data / "mavlink_logs" / "dronekit_flight_replay_flight.tlog")
+    conn = mavutil.mavlink_connection(str(tlog))
     msgs = []
     while (m := conn.recv_match(type="RADIO_STATUS")) is not None:
         msgs.append(m)

@@ -5,17 +5,14 @@ from __future__ import annotations
 import math
 import random
 import threading
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from edge.pose import PoseBuffer, euler_from_quat, quat_angle, quat_from_euler, quat_slerp
 from edge.tlog import TlogError, read_tlog
-from helpers import synthetic_flight, write_tlog
+from helpers import need_file, synthetic_flight, write_tlog
 
-SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data"
-FLIGHT = SHARED / "mavlink_logs" / "dronekit_flight_replay_flight.tlog"
 
 
 def test_euler_quaternion_round_trip_and_angle():
@@ -123,10 +120,8 @@ def test_tlog_survives_garbage_bytes_and_rejects_garbage_files(tmp_path):
         read_tlog(tmp_path / "missing.tlog")
 
 
-def test_real_flight_log():
-    if not FLIGHT.is_file():
-        pytest.skip(f"shared flight log not found at {FLIGHT}")
-    log = read_tlog(FLIGHT)
+def test_real_flight_log(shared_data):
+    log = read_tlog(need_file(shared_data / "mavlink_logs" / "dronekit_flight_replay_flight.tlog"))
     assert log.sessions == 2  # the autopilot rebooted once in this log
     assert log.counts["ATTITUDE"] == 2829 and log.counts["LOCAL_POSITION_NED"] == 1161
     assert 1000 < log.duration_s < 1400

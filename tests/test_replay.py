@@ -14,11 +14,8 @@ from edge.evaluation.ocr import normalise_word, text_metrics
 from edge.evaluation.place import OrbVocabulary, retrieval_accuracy
 from edge.replay.cli import main
 from edge.replay.source import open_recording
-from helpers import pan, texture
-from helpers import synthetic_flight, write_tlog
-from helpers import make_red_text_model
+from helpers import make_red_text_model, pan, synthetic_flight, texture, write_tlog
 
-SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 
 
 def _write_euroc(root: Path, n: int = 60) -> Path:
