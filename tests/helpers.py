@@ -62,7 +62,25 @@ def wait_port(port: int, timeout: float = 10.0) -> None:
     raise TimeoutError(f"nothing listening on 127.0.0.1:{port} after {timeout} s")
 
 
-class Mosquitto:
+class Subprocess:
+    """A helper process the tests start, then stop (SIGTERM) or kill (an outage) and start again."""
+
+    proc: subprocess.Popen | None = None
+
+    def stop(self) -> None:
+        if self.proc is not None:
+            self.proc.send_signal(signal.SIGTERM)
+            self.proc.wait(10)
+            self.proc = None
+
+    def kill(self) -> None:
+        if self.proc is not None:
+            self.proc.kill()
+            self.proc.wait(10)
+            self.proc = None
+
+
+class Mosquitto(Subprocess):
     """A Debian mosquitto broker on a loopback port; stop() and start() again on the same port."""
 
     def __init__(self, workdir: Path, port: int | None = None):
@@ -79,14 +97,8 @@ class Mosquitto:
         wait_port(self.port)
         return self
 
-    def stop(self) -> None:
-        if self.proc is not None:
-            self.proc.send_signal(signal.SIGTERM)
-            self.proc.wait(10)
-            self.proc = None
 
-
-class Ground:
+class Ground(Subprocess):
     """edge-ground as a subprocess (so the tests can kill it like a real outage)."""
 
     def __init__(self, root: Path, http_port: int | None = None, mqtt_port: int | None = None,
@@ -113,18 +125,6 @@ class Ground:
         if self.http_port is not None:
             wait_port(self.http_port)
         return self
-
-    def stop(self) -> None:
-        if self.proc is not None:
-            self.proc.send_signal(signal.SIGTERM)
-            self.proc.wait(10)
-            self.proc = None
-
-    def kill(self) -> None:
-        if self.proc is not None:
-            self.proc.kill()
-            self.proc.wait(10)
-            self.proc = None
 
 
 def ground_db(root: Path):

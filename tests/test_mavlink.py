@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import os
 import random
 import socket
 import threading
@@ -14,18 +13,11 @@ import pytest
 from edge.mavlink import (CameraComponent, MavlinkError, MavlinkLink, Telemetry, TimesyncFilter,
                           mavlink, parse_connection)
 from edge.pose import quat_from_euler
+from helpers import free_udp_port
 from pymavlink import mavutil
 
 # The fake autopilot "booted" 5 s before this module was imported: its boot clock = monotonic − this.
 BOOT_OFFSET_NS = time.monotonic_ns() - 5_000_000_000
-
-
-def free_udp_port() -> int:
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
 
 
 def wait_for(pred, timeout=5.0, step=0.02):
