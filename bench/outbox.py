@@ -28,7 +28,7 @@ sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "tests"))
 
 from edge.outbox import Outbox, OutboxConfig, Uplink, UplinkConfig, make_transport  # noqa: E402
-from outbox_helpers import MOSQUITTO, Ground, Mosquitto, free_port  # noqa: E402
+from helpers import MOSQUITTO, Ground, Mosquitto, free_port  # noqa: E402
 
 DATA = REPO.parent / "shared" / "data" / "drone_aerial_brighton_beach" / "images_2000px"
 
