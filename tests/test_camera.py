@@ -92,6 +92,7 @@ def test_native_file_is_paced_and_stamped_by_pts(short_video):
     assert elapsed > 39 / 25 * 0.8  # played at its rate, not as fast as it decodes
 
 
+@pytest.mark.slow
 def test_slow_consumer_drops_oldest_not_newest(short_video):
     cam = Camera(str(short_video), rate="native", buffer=2).start()
     time.sleep(1.0)  # ~25 frames arrive; only the 2 newest are kept
@@ -102,6 +103,7 @@ def test_slow_consumer_drops_oldest_not_newest(short_video):
     assert cam.stats.captured == cam.stats.delivered + cam.stats.dropped + len(cam._buf)
 
 
+@pytest.mark.slow
 def test_stream_reconnects_with_backoff(tmp_path, shared_data):
     """An HTTP stream that ends is reopened; frames keep coming and the reconnect is counted."""
     video = need_file(shared_data / MOTION)

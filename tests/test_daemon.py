@@ -106,6 +106,7 @@ def test_preflight_checks_what_parsing_does_not_touch(tmp_path, text, message):
     assert message.format(tmp=tmp_path) in str(e.value) and "\n" not in str(e.value)
 
 
+@pytest.mark.slow
 def test_check_config_cli(tmp_path, model_path):
     good = _write(tmp_path, f"[model]\npath = '{model_path}'\n[outbox]\nroot = '{tmp_path / 'ob'}'\n")
     r = subprocess.run([sys.executable, "-m", "edge.daemon", "--check-config", "-c", str(good)],
@@ -315,6 +316,7 @@ def test_threads_and_pinning_come_from_the_profile(tmp_path):
     assert sorted(os.sched_getaffinity(0)) == allowed  # only that thread was pinned
 
 
+@pytest.mark.slow
 def test_demo_on_the_built_in_samples(tmp_path, model_path):
     r = subprocess.run([sys.executable, "-m", "edge.daemon", "demo", "--model", str(model_path),
                         "--out", str(tmp_path / "demo"), "--seconds", "6"],
@@ -348,6 +350,7 @@ def test_auto_buffer_grows_on_drops_up_to_the_cap_and_a_fixed_one_never():
     assert fixed.camera.buffer == 10
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("case", ["dead camera", "corrupt model"])
 def test_start_up_failures_exit_1_with_one_line(tmp_path, model_path, case):
     model = model_path
@@ -390,6 +393,7 @@ def _task_cpus() -> dict[str, str]:
     return out
 
 
+@pytest.mark.slow
 def test_inference_threads_are_pinned(model_path):
     allowed = sorted(os.sched_getaffinity(0))
     if len(allowed) < 2 or not Path("/proc/self/task").is_dir():

@@ -9,6 +9,8 @@ import threading
 import time
 
 
+import pytest
+
 from edge.daemon.config import parse_config
 from edge.daemon.service import Daemon
 from edge.sdnotify import Notifier
@@ -18,6 +20,7 @@ from helpers import NotifySocket, need_file
 MOTION = "videos/pexels_sample_video_for_motion.mp4"
 
 
+@pytest.mark.slow
 def test_watchdog_only_while_frames_flow(tmp_path, monkeypatch, shared_data):
     motion = need_file(shared_data / MOTION)
     handler = functools.partial(http.server.SimpleHTTPRequestHandler, directory=str(motion.parent))

@@ -99,6 +99,7 @@ def _save(path, model, **extra):
     return save_checkpoint(path, ckpt)
 
 
+@pytest.mark.slow
 def test_checkpoint_round_trip_and_onnx_agree(tmp_path):
     torch.manual_seed(0)
     net = MiniNet(2).eval()
@@ -130,6 +131,7 @@ def test_checkpoint_round_trip_and_onnx_agree(tmp_path):
         evaluate_folder(onnx_path, folder, (256, 128))
 
 
+@pytest.mark.slow
 def test_checkpoint_errors_are_one_line(tmp_path):
     with pytest.raises(CheckpointError, match="not found"):
         load_checkpoint(tmp_path / "nope.pt")
@@ -183,6 +185,7 @@ def test_paired_iou_difference_separates_a_real_gain_from_luck():
         paired_iou_difference(a, a[:5])
 
 
+@pytest.mark.slow
 def test_cli_compare_prints_both_models_and_the_interval(tmp_path, capsys):
     torch.manual_seed(0)
     ck_a = _save(tmp_path / "a.pt", MiniNet(2))
@@ -219,6 +222,7 @@ def test_real_icdar_images_all_text_model(shared_data):
     assert 0 < res["precision"] < 20  # incidental text covers a small part of a frame
 
 
+@pytest.mark.slow
 def test_checkpoints_of_every_architecture_load(tmp_path):
     from mininet.models import get_model, list_models
     for arch in list_models():

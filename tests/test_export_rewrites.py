@@ -165,6 +165,7 @@ def test_rewrites_on_the_exported_mininet_keep_outputs(mininet_onnx):
         assert (got.argmax(1) == ref.argmax(1)).mean() > 0.999
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("stride", [1, 2])
 def test_fuse_separable_matches_torch_separable_conv(stride):
     from export.onnx_export import export_onnx  # noqa: F401  (same exporter as the product)

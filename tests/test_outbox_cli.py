@@ -8,6 +8,8 @@ import sys
 
 import numpy as np
 
+import pytest
+
 from edge.outbox import Outbox, OutboxConfig
 from edge.outbox.cli import main
 
@@ -45,6 +47,7 @@ def test_purge_needs_an_explicit_choice(tmp_path, capsys):
         assert box.stats().items == 0 and box.stats().counters["purged"] == 4
 
 
+@pytest.mark.slow
 def test_drain_over_http_as_a_subprocess(tmp_path):
     ids = make_box(tmp_path / "box")
     ground = Ground(tmp_path / "ground", http_port=free_port()).start()

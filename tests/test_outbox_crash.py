@@ -10,6 +10,8 @@ import subprocess
 import sys
 import time
 
+import pytest
+
 from edge.outbox import Outbox, OutboxConfig
 from edge.outbox import envelope as env_mod
 
@@ -18,6 +20,7 @@ from helpers import REPO
 CYCLES = int(os.environ.get("OUTBOX_KILL_CYCLES", "50"))  # raise it for a soak run
 
 
+@pytest.mark.slow
 def test_kill9_never_loses_an_acknowledged_item_or_shows_a_partial_file(tmp_path):
     root = tmp_path / "box"
     expected: dict[str, str] = {}  # id -> payload sha256, for every enqueue that returned

@@ -67,6 +67,7 @@ def new_box(tmp_path) -> Outbox:
 
 
 @needs_mosquitto
+@pytest.mark.slow
 def test_mqtt_broker_down_then_up_delivers_everything_once(tmp_path):
     broker = Mosquitto(tmp_path).start()
     ground = Ground(tmp_path / "ground", mqtt_port=broker.port).start()
@@ -95,6 +96,7 @@ def test_mqtt_broker_down_then_up_delivers_everything_once(tmp_path):
 
 
 @needs_mosquitto
+@pytest.mark.slow
 def test_mqtt_ground_receiver_killed_then_back(tmp_path):
     broker = Mosquitto(tmp_path).start()
     groot = tmp_path / "ground"
@@ -123,6 +125,7 @@ def test_mqtt_ground_receiver_killed_then_back(tmp_path):
     assert up.stats.item_failures > 0  # the outage really cost acks, and was retried
 
 
+@pytest.mark.slow
 def test_http_receiver_down_then_up_drains_in_priority_order(tmp_path):
     """During the outage items pile up to the cap (the best 8 of 16 survive), then drain best first."""
     port = free_port()

@@ -26,6 +26,9 @@ from profiles.stats import latency_stats  # noqa: E402
 W, H = 128, 64
 FAST = ["--runs", "6", "--warmup", "1", "--profile-runs", "2", "--no-progress"]
 
+# Every test here runs edge-profile, which measures in subprocesses.
+pytestmark = pytest.mark.slow
+
 
 @pytest.fixture(scope="module")
 def models(tmp_path_factory):

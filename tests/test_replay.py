@@ -210,6 +210,7 @@ def test_verified_label_credits_a_keyframe_of_the_same_place_whenever_it_was_tak
     assert asked[0] == (5, 30) and (15, 10) in asked  # asked in rank order
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(shutil.which("tesseract") is None, reason="tesseract-ocr not installed")
 def test_replay_eval_reads_words_at_equal_budgets(tmp_path):
     """A sign that is sharp in a few frames and blurred in the rest: quality selection reads it more."""
@@ -279,6 +280,7 @@ def test_text_metrics_with_one_word_list_per_scene():
     assert m["set_recall"] == pytest.approx(3 / 4)  # CAFE, SALE, BIG of CAFE, COFFEE, SALE, BIG
 
 
+@pytest.mark.slow
 def test_folds_hold_every_frame_back_once_and_pool_the_queries():
     from edge.evaluation.experiment import evaluate_recording
     from edge.keyframes import SelectorConfig, VisualTriggerConfig

@@ -265,6 +265,7 @@ def test_http_transport_config_refuses_unsafe_settings(tmp_path):
 
 
 @needs_openssl
+@pytest.mark.slow
 def test_edge_ground_cli_serves_https_with_tokens(tmp_path, pki, token_file):
     import signal
     import subprocess

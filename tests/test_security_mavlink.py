@@ -208,6 +208,7 @@ def test_signing_key_file_formats_and_mode(tmp_path):
         MavlinkSigning(KEY, allow_unsigned=["NOPE"])
 
 
+@pytest.mark.slow
 def test_daemon_with_a_signing_key_hears_only_the_signed_autopilot(tmp_path):
     """edge-daemon end to end (selection 'base': no model needed): an unsigned autopilot speaks
     first, a signed one after it; the daemon locks on to the signed one and signs its own HEARTBEAT."""

@@ -18,9 +18,12 @@ from edge.outbox.transports.mqtt import MQTTSecurity, new_client
 from helpers import jpeg, wait_for
 from helpers import FAST, MOSQUITTO, MOSQUITTO_PASSWD, OPENSSL, SecureMosquitto, TestPKI, drain_all, secret_file
 
-pytestmark = pytest.mark.skipif(MOSQUITTO is None or MOSQUITTO_PASSWD is None or OPENSSL is None,
-                                reason="needs Debian's mosquitto (with mosquitto_passwd) and openssl "
-                                       "(listed in scripts/system-packages.txt)")
+pytestmark = [
+    pytest.mark.skipif(MOSQUITTO is None or MOSQUITTO_PASSWD is None or OPENSSL is None,
+                       reason="needs Debian's mosquitto (with mosquitto_passwd) and openssl "
+                              "(listed in scripts/system-packages.txt)"),
+    pytest.mark.slow,  # a TLS broker and its clients, for real
+]
 
 PASSWORDS = {"uav1": "uav1-pw-5b0c1e7d", "uav2": "uav2-pw-90af22c1", "ground": "ground-pw-77e1d0aa"}
 

@@ -100,6 +100,7 @@ def _daemon_config(tmp_path, mavlink: str = "", uplink: str = "") -> Path:
     return conf
 
 
+@pytest.mark.slow
 def test_daemon_refuses_to_start_with_a_readable_signing_key(tmp_path):
     key = secret_file(tmp_path / "mavlink-key", "00" * 32, mode=0o644)
     conf = _daemon_config(tmp_path, f'signing_key_file = "{key}"')
@@ -118,6 +119,7 @@ def test_daemon_refuses_to_start_with_a_readable_signing_key(tmp_path):
     assert r.returncode == 0, r.stderr
 
 
+@pytest.mark.slow
 def test_daemon_refuses_a_readable_uplink_password_but_status_does_not_need_it(tmp_path):
     pw = secret_file(tmp_path / "pw", "secret", mode=0o644)
     conf = _daemon_config(tmp_path, uplink=f'transport = "mqtt"\n[uplink.settings]\nusername = "drone"\n'

@@ -117,6 +117,7 @@ def make_mininet_model(path: Path, width: int = 128, height: int = 64) -> Path:
     return path
 
 
+@pytest.mark.slow
 def test_real_mininet_export_runs_a_batch(tmp_path):
     seg = Segmenter(make_mininet_model(tmp_path / "mininet.onnx"), intra_op_threads=2)
     frames = [np.random.default_rng(i).integers(0, 255, (90, 160, 3), dtype=np.uint8) for i in range(3)]
@@ -126,6 +127,7 @@ def test_real_mininet_export_runs_a_batch(tmp_path):
     np.testing.assert_array_equal(masks, logits[:, 1] > logits[:, 0])
 
 
+@pytest.mark.slow
 def test_batch_parallel_matches_one_call_and_uses_one_ort_thread_per_worker(tmp_path):
     path = make_mininet_model(tmp_path / "mininet.onnx")
     par = Segmenter(path, intra_op_threads=2)

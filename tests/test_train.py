@@ -85,6 +85,7 @@ def test_config_rejects_typos_and_applies_overrides(tmp_path):
         load_config(tmp_path / "broken.toml")
 
 
+@pytest.mark.slow
 def test_resume_with_weight_average_is_exact_and_ships_the_average(tmp_path):
     cfg = load_config(write_recipe(tmp_path, iterations=4, extra="ema_decay = 0.5\niou_loss_weight = 1.0"))
     train(cfg, tmp_path / "straight", progress=False)
@@ -151,6 +152,7 @@ def test_validation_records_no_gradients_and_restores_training_mode(tmp_path):
     assert net.training
 
 
+@pytest.mark.slow
 def test_tiny_run_writes_checkpoints_log_and_curve(tmp_path):
     cfg = load_config(write_recipe(tmp_path))
     out = tmp_path / "run"
@@ -175,6 +177,7 @@ def test_tiny_run_writes_checkpoints_log_and_curve(tmp_path):
     assert all(torch.equal(a, b) for a, b in zip(model.state_dict().values(), m2.state_dict().values()))
 
 
+@pytest.mark.slow
 def test_resume_is_exact(tmp_path):
     cfg = load_config(write_recipe(tmp_path, iterations=4))
     train(cfg, tmp_path / "straight", progress=False)
@@ -192,6 +195,7 @@ def test_resume_is_exact(tmp_path):
     assert a["optimizer"]["state"][0]["step"] == b["optimizer"]["state"][0]["step"]
 
 
+@pytest.mark.slow
 def test_init_from_fine_tunes_from_another_run(tmp_path):
     cfg = load_config(write_recipe(tmp_path, iterations=2))
     train(cfg, tmp_path / "a", progress=False)
@@ -205,6 +209,7 @@ def test_init_from_fine_tunes_from_another_run(tmp_path):
         assert torch.allclose(v, b["model"][k], atol=1e-6), k
 
 
+@pytest.mark.slow
 def test_cli_trains_and_reports_bad_input(tmp_path, capsys):
     cfg = write_recipe(tmp_path, iterations=2)
     assert train_main([str(cfg), "--out", str(tmp_path / "cli"), "--no-progress"]) == 0
