@@ -19,10 +19,13 @@ from edge.outbox.transports.mqtt import MQTTSecurity
 from edge.security.secrets import SecretFileError
 from edge.security.tls import TLSConfigError, server_context
 
+from .api import GroundAPI
 from .http import MAX_BODY_BYTES, GroundHTTPServer
 from .mqtt import GroundMQTTSubscriber
 from .receiver import RateLimiter, TokenTable
 from .store import GroundStore
+from .viewer import VIEWER_PATH, Viewer
+from .viewer_auth import ViewerAuth
 
 __all__ = ["main"]
 
@@ -63,6 +66,10 @@ def main(argv: list[str] | None = None) -> int:
     h.add_argument("--rate", type=float, default=10.0, metavar="PER_S",
                    help="keyframes per second accepted per vehicle (default 10; 0: no limit)")
     h.add_argument("--burst", type=float, default=30.0, help="rate limit burst (default 30)")
+    v = p.add_argument_group("the viewer (docs/ground.md): a page and a JSON API on the --http server, read-only")
+    v.add_argument("--viewer-token-file", help="tokens that may view every vehicle and deliver nothing, one "
+                                               "'NAME TOKEN' per line (chmod 600); a vehicle's token views that vehicle")
+    v.add_argument("--no-viewer", action="store_true", help="serve the receiver only")
     m = p.add_argument_group("MQTT security")
     m.add_argument("--mqtt-ca", help="TLS to the broker, verified against this CA (PEM)")
     m.add_argument("--mqtt-cert", help="client certificate for the broker (PEM) ...")
@@ -78,11 +85,14 @@ def main(argv: list[str] | None = None) -> int:
         p.error("--tls-cert and --tls-key go together")
     if a.client_ca and not a.tls_cert:
         p.error("--client-ca needs --tls-cert/--tls-key")
+    if a.viewer_token_file and (not a.http or a.no_viewer):
+        p.error("--viewer-token-file is for the viewer, which needs --http (and no --no-viewer)")
     if a.max_body < 1024:
         p.error("--max-body must be >= 1024")
     try:
         # Secrets first: a ground that would run with a readable key or token file refuses to start.
         tokens = TokenTable.load(a.token_file) if a.token_file else None
+        viewer_tokens = TokenTable.load(a.viewer_token_file) if a.viewer_token_file else None
         tls = server_context(a.tls_cert, a.tls_key, a.client_ca, who="edge-ground") if a.tls_cert else None
         limiter = RateLimiter(a.rate, max(1.0, a.burst)) if a.rate > 0 else None
         mqtt_sec = MQTTSecurity(a.mqtt_ca, a.mqtt_cert, a.mqtt_key, a.mqtt_username, a.mqtt_password_file,
@@ -108,11 +118,16 @@ def main(argv: list[str] | None = None) -> int:
         except OSError as e:
             print(f"edge-ground: error: cannot listen on {a.http}: {e.strerror}", file=sys.stderr)
             return 2
+        if not a.no_viewer:
+            auth = ViewerAuth(tokens, viewer_tokens, server.client_ca)
+            server.viewer = Viewer(GroundAPI(store), auth, secure=tls is not None, limiter=limiter)
         threading.Thread(target=server.serve_forever, name="http", daemon=True).start()
         parts.append(f"http {server.url} ({server.auth_summary()})")
+        if server.viewer is not None:
+            parts.append(f"viewer {server.url[: -len(server.path)]}{VIEWER_PATH}")
         if tokens is None and tls is None and not _is_loopback(host):
             log.warning("HTTP receiver on %s without --token-file or --client-ca: anyone who can reach it "
-                        "can store keyframes", host)
+                        "can store keyframes%s", host, "" if a.no_viewer or viewer_tokens else " and see them all")
     if a.mqtt:
         host, port = _hostport(a.mqtt, "--mqtt")
         sub = GroundMQTTSubscriber(store, host, port, a.topic_prefix, a.client_id, security=mqtt_sec)

@@ -48,6 +48,7 @@ def _handler_for(server: "GroundHTTPServer") -> type[BaseHTTPRequestHandler]:
 
     class Handler(BaseHTTPRequestHandler):
         protocol_version = "HTTP/1.1"  # keep-alive: the drone reuses one connection
+        sender: str | None = None  # the vehicle the request authenticated as (refusals are counted under it)
         timeout = 30  # a client that stalls mid-request does not hold a thread forever
 
         def _reply(self, code: int, obj: dict[str, Any], headers: dict[str, str] | None = None) -> None:
@@ -63,6 +64,7 @@ def _handler_for(server: "GroundHTTPServer") -> type[BaseHTTPRequestHandler]:
         def _refuse(self, code: int, error: str, headers: dict[str, str] | None = None) -> None:
             # Refused before the body was read: the connection cannot be reused.
             self.close_connection = True
+            store.note_refusal(self.sender, code, error)  # the link health the viewer shows
             log.info("http %s: %d %s", self.client_address[0], code, error)
             self._reply(code, {"error": error}, {**(headers or {}), "Connection": "close"})
 
@@ -88,16 +90,22 @@ def _handler_for(server: "GroundHTTPServer") -> type[BaseHTTPRequestHandler]:
             return None, None
 
         def do_GET(self) -> None:  # noqa: N802
+            if server.viewer is not None and server.viewer.handle_get(self):
+                return  # the viewer's page and JSON API (ground.viewer)
             if self.path == "/v1/health":
                 self._reply(200, {"status": "ok", "keyframes": store.count()})
             else:
                 self._reply(404, {"error": f"no such path {self.path}"})
 
         def do_POST(self) -> None:  # noqa: N802
+            if server.viewer is not None and server.viewer.handle_post(self):
+                return  # the viewer's log-in and log-out
             # Every check that needs no body comes first: nothing unauthenticated is read or stored.
+            self.sender = None
             if self.path != path:
                 return self._refuse(404, f"POST keyframes to {path}")
             vehicle, refusal = self._authenticate()
+            self.sender = vehicle
             limiter = server.limiter
             if refusal is not None:
                 # Failed logins are rate limited per address too (no free guessing, no log flood).
@@ -153,6 +161,7 @@ class GroundHTTPServer(ThreadingHTTPServer):
         self.store, self.path, self.tokens, self.tls, self.limiter = store, path, tokens, tls, limiter
         self.max_body_bytes = max_body_bytes
         self.client_ca = tls is not None and tls.verify_mode == ssl.CERT_REQUIRED
+        self.viewer = None  # a ground.viewer.Viewer serves its page and API beside the receiver
         super().__init__((host, port), _handler_for(self))
 
     def finish_request(self, request, client_address) -> None:

@@ -77,6 +77,10 @@ class TokenTable:
                 found = vehicle
         return found
 
+    def digest(self, name: str) -> bytes | None:
+        """SHA-256 of ``name``'s token: the key of values derived from it (the viewer's session cookie)."""
+        return self._digests.get(name)
+
     def __len__(self) -> int:
         return len(self._digests)
 

@@ -1,14 +1,16 @@
 """The ground store: keyframes and metadata on disk, de-duplicated by item id, acked once durable.
 
 Layout under ``root``: ``<vehicle>/<id>.jpg`` and ``<vehicle>/<id>.json`` (header + receipt),
-and ``ground.db`` (index of keyframes and a log of every arrival, duplicates included). A
-repeated id is acked again (the drone may have missed the first ack) but stored once. Every
-envelope header is checked against the schema (ground.receiver) before anything is written.
+and ``ground.db`` (index of keyframes, a log of every arrival, duplicates included, and counts
+of refused requests per sender and status). A repeated id is acked again (the drone may have
+missed the first ack) but stored once. Every envelope header is checked against the schema
+(ground.receiver) before anything is written.
 """
 
 from __future__ import annotations
 
 import json
+import logging
 import re
 import sqlite3
 import threading
@@ -22,6 +24,8 @@ from edge.outbox.envelope import NAME_PATTERN
 from .receiver import HeaderInvalid, check_header
 
 __all__ = ["GroundStore", "GroundDiskFull", "GroundRefused"]
+
+log = logging.getLogger(__name__)
 
 _NAME = re.compile(NAME_PATTERN)
 
@@ -56,8 +60,16 @@ class GroundStore:
             CREATE TABLE IF NOT EXISTS arrivals(
                 seq INTEGER PRIMARY KEY AUTOINCREMENT, id TEXT NOT NULL, t REAL NOT NULL,
                 nbytes INTEGER NOT NULL, duplicate INTEGER NOT NULL, via TEXT NOT NULL);
+            CREATE INDEX IF NOT EXISTS arrivals_t ON arrivals(t);
+            CREATE INDEX IF NOT EXISTS keyframes_received ON keyframes(vehicle, received);
+            CREATE INDEX IF NOT EXISTS keyframes_created ON keyframes(vehicle, created);
+            CREATE TABLE IF NOT EXISTS refusals(
+                vehicle TEXT NOT NULL, code INTEGER NOT NULL, count INTEGER NOT NULL, last REAL NOT NULL,
+                error TEXT NOT NULL, PRIMARY KEY (vehicle, code));
             """
         )
+        self._refusals: dict[tuple[str, int], tuple[int, float, str]] = {}  # not yet written
+        self._refusals_written = 0.0
 
     def store(self, blob: bytes, via: str, vehicle: str | None = None,
               item_id: str | None = None) -> tuple[env_mod.Envelope, bool]:
@@ -66,7 +78,21 @@ class GroundStore:
         ``vehicle``/``item_id``: what the sender is authenticated as / the id it addressed; an
         envelope claiming anything else is refused (GroundRefused 403). An id already stored for
         another vehicle is refused (409) rather than acked as that vehicle's duplicate. Raises
-        EnvelopeError on garbage or a header that breaks the schema."""
+        EnvelopeError on garbage or a header that breaks the schema. Each refusal is counted
+        (:meth:`note_refusal`) under ``vehicle``."""
+        try:
+            return self._store(blob, via, vehicle, item_id)
+        except GroundRefused as e:
+            self.note_refusal(vehicle, e.code, str(e))
+            raise
+        except env_mod.EnvelopeError as e:
+            self.note_refusal(vehicle, 400, str(e))
+            raise
+        except GroundDiskFull as e:
+            self.note_refusal(vehicle, 507, str(e))
+            raise
+
+    def _store(self, blob: bytes, via: str, vehicle: str | None, item_id: str | None) -> tuple[env_mod.Envelope, bool]:
         t = time.time()
         header, _ = env_mod.decode_header(blob)
         try:
@@ -123,6 +149,36 @@ class GroundStore:
             raise env_mod.EnvelopeError(f"envelope: vehicle/id {vehicle!r}/{item_id!r} leaves the store")
         return vdir
 
+    def note_refusal(self, vehicle: str | None, code: int, error: str) -> None:
+        """Count one refused request under its sender (``vehicle``; None: not identified) and HTTP
+        status. Counts are written at most once a second, and on :meth:`flush_refusals` and close,
+        so a flood of refusals costs no fsync each (a kill -9 loses at most the last second's)."""
+        key = (vehicle or "", int(code))
+        with self._lock:
+            n = self._refusals.get(key, (0, 0.0, ""))[0]
+            self._refusals[key] = (n + 1, time.time(), error[:300])
+            if time.monotonic() - self._refusals_written >= 1.0:
+                self._write_refusals()
+
+    def flush_refusals(self) -> None:
+        with self._lock:
+            self._write_refusals()
+
+    def _write_refusals(self) -> None:
+        # Holds self._lock. A failed write keeps the counts in memory for the next one.
+        self._refusals_written = time.monotonic()
+        if not self._refusals:
+            return
+        rows = [(v, c, n, t, e) for (v, c), (n, t, e) in self._refusals.items()]
+        try:
+            self._db.executemany(
+                "INSERT INTO refusals VALUES(?,?,?,?,?) ON CONFLICT(vehicle, code) DO UPDATE SET "
+                "count=count+excluded.count, last=excluded.last, error=excluded.error", rows)
+        except sqlite3.Error as e:
+            log.warning("ground: cannot record %d refusal count(s) yet: %s", len(rows), e)
+            return
+        self._refusals.clear()
+
     def ids(self) -> list[str]:
         with self._lock:
             return [r[0] for r in self._db.execute("SELECT id FROM keyframes ORDER BY received")]
@@ -133,4 +189,5 @@ class GroundStore:
 
     def close(self) -> None:
         with self._lock:
+            self._write_refusals()
             self._db.close()

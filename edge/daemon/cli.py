@@ -48,6 +48,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--model", type=Path, help="demo: the ONNX model")
     ap.add_argument("--out", type=Path, default=Path("demo-out/daemon"), help="demo: output folder")
     ap.add_argument("--seconds", type=float, help="demo: stop (SIGTERM) after this long; default: whole video")
+    ap.add_argument("--serve", action=argparse.BooleanOptionalAction, default=None,
+                    help="demo: keep the ground's viewer up after the run until Ctrl-C (default: from a terminal)")
     a = ap.parse_args(argv)
 
     if a.command == "demo":
@@ -55,7 +57,7 @@ def main(argv: list[str] | None = None) -> int:
             ap.error("demo needs --model M.onnx (export one with edge-export)")
         from edge.daemon.demo import run_demo
 
-        return run_demo(a.model, a.out, a.seconds)
+        return run_demo(a.model, a.out, a.seconds, serve=a.serve)
 
     if a.command == "status" and a.status_file:
         return show_status(Path(a.status_file), a.json)
