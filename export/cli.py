@@ -34,11 +34,14 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --calib-method percentile: share of values kept inside the range (default 99.99)")
     p.add_argument("--preset", default="avx2", help="quantization preset (quantize.presets; default avx2)")
     p.add_argument("--max-iou-drop", type=float, default=1.0,
-                   help="accuracy gate: largest allowed FP32->INT8 text IoU drop in points (default 1.0)")
+                   help="accuracy gate: largest allowed FP32->INT8 text IoU drop in points, applied to the upper end "
+                        "of its 95 %% paired bootstrap interval over the --val images (default 1.0)")
     p.add_argument("--batch", default="1", help="static batch size, or 'dynamic' (default 1)")
     p.add_argument("--input-size", type=_size, help="WxH, default: the checkpoint's training size")
     p.add_argument("--val", type=Path, help="ICDAR-2015-layout folder (images/, gt/) for the accuracy gate")
-    p.add_argument("--val-ids", default="201-250", help="image ids of --val to use (default 201-250, held out)")
+    p.add_argument("--val-ids", default=None,
+                   help="image ids of --val to use, e.g. 901-1000 (default: all; use validation images, "
+                        "never the test images)")
     p.add_argument("--exclude-nodes", default="", help="comma-separated node names to keep FP32 in INT8")
     p.add_argument("--auto-exclude", type=int, default=4, metavar="N",
                    help="while the accuracy gate fails, keep up to N more nodes FP32, worst per-layer "

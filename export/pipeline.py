@@ -65,7 +65,7 @@ class ExportOptions:
     batch: str = "1"                    # "1", "4", ... or "dynamic"
     input_size: tuple[int, int] | None = None
     val: Path | None = None
-    val_ids: str | None = "201-250"
+    val_ids: str | None = None          # None: every image of --val
     parity_images: int = 8
     latency_runs: int = 30
     exclude_nodes: list[str] = field(default_factory=list)
@@ -234,10 +234,16 @@ def _batch_one(model: onnx.ModelProto) -> onnx.ModelProto:
 
 
 def _held_out_names(opts: ExportOptions) -> set[str]:
-    """Image file names of the validation ids, so calibrating on the same folder never sees them."""
-    if opts.val is None or not opts.val_ids:
+    """Image file names of the validation images (all of --val without --val-ids), so calibrating
+    on the same folder never sees them."""
+    if opts.val is None:
         return set()
-    from mininet.data.icdar2015 import parse_id_ranges
+    from mininet.data.icdar2015 import icdar_pairs, parse_id_ranges
+    if not opts.val_ids:
+        try:
+            return {p.name for _, p, _ in icdar_pairs(opts.val)}
+        except ValueError:
+            return set()
     return {f"img_{i}{ext}" for i in parse_id_ranges(opts.val_ids) for ext in (".jpg", ".png", ".jpeg")}
 
 
@@ -315,20 +321,21 @@ def _int8_stage(opts, meta, model, raw, x_check, raw_ref, input_size, batch, fee
         log("warning: no --val folder given: the INT8 accuracy gate did not run")
         return
     res = {"fp32": gated.fp32_accuracy, "int8": best["accuracy"]}
-    drop = best["text_iou_drop_points"]
+    drop, (lo, hi) = best["text_iou_drop_points"], best["text_iou_drop_95"]
     acc = {"folder": str(opts.val), "ids": opts.val_ids, **res, "text_iou_drop_points": drop,
-           "max_iou_drop": opts.max_iou_drop, "passed": passes_gate(drop, opts.max_iou_drop)}
+           "text_iou_drop_95": [lo, hi], "rule": "upper end of the 95 % paired bootstrap interval <= max_iou_drop",
+           "max_iou_drop": opts.max_iou_drop, "passed": passes_gate(hi, opts.max_iou_drop)}
     report["accuracy"] = acc
-    log(f"accuracy: text IoU fp32 {res['fp32']['iou']:.2f} %, int8 {res['int8']['iou']:.2f} % "
-        f"(drop {drop:.2f} points, limit {opts.max_iou_drop})")
+    log(f"accuracy: text IoU fp32 {res['fp32']['iou']:.2f} %, int8 {res['int8']['iou']:.2f} % on {res['int8']['images']} "
+        f"images (drop {drop:.2f} points, 95 % interval {lo:.2f} to {hi:.2f}, limit {opts.max_iou_drop} on the upper end)")
     if not acc["passed"]:
         tried = len(attempts[-1]["excluded"]) - len(opts.exclude_nodes)
         hint = (f"--auto-exclude {opts.auto_exclude} tried {tried} node(s) in FP32, the shipped attempt keeps "
                 f"{len(best['excluded']) - len(opts.exclude_nodes)}; try a larger --auto-exclude, more --calib-count "
                 "or --calib-method percentile"
                 if opts.auto_exclude else "try --auto-exclude 4, or see layer_error in export-report.md for nodes to exclude")
-        failures.append((f"accuracy gate failed: INT8 text IoU drops {drop:.2f} points > --max-iou-drop "
-                         f"{opts.max_iou_drop} ({hint})", 3))
+        failures.append((f"accuracy gate failed: INT8 text IoU drop {drop:.2f} points, 95 % interval up to "
+                         f"{hi:.2f} > --max-iou-drop {opts.max_iou_drop} ({hint})", 3))
 
 
 def _evaluate(opts, path: Path, batch: int, td: Path, label: str) -> dict:
@@ -339,5 +346,5 @@ def _evaluate(opts, path: Path, batch: int, td: Path, label: str) -> dict:
 
     if batch > 1:  # the evaluator feeds one image at a time
         path = save_model(_batch_one(onnx.load(str(path))), td / f"{label}.batch1.onnx")
-    r = evaluate_folder(str(path), opts.val, ids=parse_id_ranges(opts.val_ids), threads=2)
-    return {k: r[k] for k in ("iou", "precision", "recall", "images")}
+    r = evaluate_folder(str(path), opts.val, ids=parse_id_ranges(opts.val_ids), threads=2, per_image=True)
+    return {k: r[k] for k in ("iou", "precision", "recall", "images", "per_image_counts")}

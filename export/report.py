@@ -77,15 +77,18 @@ def to_markdown(r: dict) -> str:
                     + "the quantized node whose FP32 form alone raised the INT8 logits' SQNR (vs FP32, on calibration "
                     "images) most was kept FP32, and the model re-quantized and re-checked. Attempt "
                     f"{ae['chosen_attempt']} is shipped.", "",
-                    _row("attempt", "SELU", "nodes kept FP32", "INT8 text IoU %", "drop (points)", "gate", "then"),
-                    _row(*["---"] * 7)]
+                    _row("attempt", "SELU", "nodes kept FP32", "INT8 text IoU %", "drop (points)",
+                         "drop 95 % interval", "gate", "then"),
+                    _row(*["---"] * 8)]
             base = ae.get("sensitivity", {}).get("baseline_sqnr_db")
             for i, a in enumerate(ae["attempts"], 1):
                 nxt = a.get("then_excluded")
                 why = (f"keep {nxt['node']} ({nxt['op_type']}) FP32: logits SQNR {base} → {nxt['sqnr_db']} dB alone "
                        "in FP32" if nxt else "exact SELU" if a.get("then_exact_selu") else "")
+                ci = a.get("text_iou_drop_95")
                 out.append(_row(i, a.get("selu", "exact"), ", ".join(a["excluded"]) or "none", a["int8_iou"],
-                                a["text_iou_drop_points"], "pass" if a["passed"] else "FAIL", why))
+                                a["text_iou_drop_points"], f"{ci[0]} to {ci[1]}" if ci else "",
+                                "pass" if a["passed"] else "FAIL", why))
             out.append("")
         if "rewrites_int8_source" in r:
             rs = r["rewrites_int8_source"]
@@ -128,8 +131,10 @@ def to_markdown(r: dict) -> str:
         elif a:
             out += [_row("model", "text IoU %", "precision %", "recall %", "images"), _row(*["---"] * 5)]
             out += [_row(k, a[k]["iou"], a[k]["precision"], a[k]["recall"], a[k]["images"]) for k in ("fp32", "int8")]
-            out += ["", f"Drop {a['text_iou_drop_points']} points (limit {a['max_iou_drop']}): "
-                    f"{'pass' if a['passed'] else 'FAIL'}. Folder {a['folder']}, images {a['ids']}.", ""]
+            ci = a.get("text_iou_drop_95") or [a["text_iou_drop_points"]] * 2
+            out += ["", f"Drop {a['text_iou_drop_points']} points, 95 % paired bootstrap interval over the images "
+                    f"{ci[0]} to {ci[1]}; the gate takes the upper end (limit {a['max_iou_drop']}): "
+                    f"{'pass' if a['passed'] else 'FAIL'}. Folder {a['folder']}, images {a['ids'] or 'all'}.", ""]
     lat = r.get("latency", {})
     if lat:
         out += ["## Quick latency (this machine, 2 intra-op threads, spinning off, interleaved)", "",

@@ -15,6 +15,7 @@ import cv2
 import numpy as np
 
 from edge.contract import INPUT_CONTRACT, META_ARCHITECTURE, META_PRECISION, SIZE_MULTIPLE, preprocess
+from edge.evaluation.bootstrap import paired_iou_difference
 from mininet.data.icdar2015 import IGNORE_INDEX, IcdarFolder
 
 __all__ = [
@@ -265,45 +266,25 @@ def _result(predictor: Predictor, data: IcdarFolder, folder, counts: np.ndarray,
 
 def evaluate_folder(model, folder: str | Path, input_size: tuple[int, int] | None = None, *,
                     ids: set[int] | None = None, threads: int | None = None, device: str = "cpu",
-                    progress: Callable[[int, int], None] | None = None) -> dict[str, Any]:
+                    progress: Callable[[int, int], None] | None = None,
+                    per_image: bool = False) -> dict[str, Any]:
     """Binary text metrics of ``model`` on an ICDAR-2015-layout folder.
 
     Each image is preprocessed to the model input (``edge.contract.preprocess``), predicted, the
     label map resized back to the original size (nearest) and compared with the rasterised quads;
     ``###`` regions are ignored, counts are summed over all images. Returns percent values:
     ``iou``, ``precision``, ``recall``, plus ``images``, ``input_size``, pixel counts and timing.
+    ``per_image``: also ``per_image_counts``, each image's text (tp, fp, fn) pixels, for paired
+    comparisons (``paired_iou_difference``).
     """
     predictor = load_predictor(model, input_size, threads, device)
     data = IcdarFolder(folder, ids)
     t0 = time.perf_counter()
     counts, infer = _image_counts([predictor], data, progress)
-    return _result(predictor, data, folder, counts[0], infer[0], t0)
-
-
-def paired_iou_difference(counts_a: np.ndarray, counts_b: np.ndarray, boot: int = 4000,
-                          seed: int = 0) -> dict[str, float]:
-    """Text IoU of b minus a (points) over the same images, with a 95 % paired bootstrap interval.
-
-    Images are resampled with replacement and both summed IoUs recomputed on each resample, so the
-    interval is that of the dataset-level metric. ``p_not_better`` is the share of resamples
-    where b does not beat a: below 0.025 exactly when the whole interval is above 0. On ten
-    validation images a few points of IoU are within this interval; it says whether a new
-    checkpoint's gain is more than the luck of which images are in the set."""
-    a = np.asarray(counts_a, np.float64)
-    b = np.asarray(counts_b, np.float64)
-    if a.shape != b.shape or a.ndim != 2 or a.shape[1] != 3:
-        raise ValueError(f"paired_iou_difference: need two (N, 3) count arrays of one shape, got {a.shape} and {b.shape}")
-    delta = _summed(b)["iou"] - _summed(a)["iou"]
-    if len(a) == 0:
-        return {"delta": 0.0, "lo": 0.0, "hi": 0.0, "p_not_better": 1.0}
-    idx = np.random.default_rng(seed).integers(0, len(a), (boot, len(a)))
-    def iou(c):  # c: (boot, N, 3)
-        s = c.sum(1)
-        den = s.sum(1)
-        return np.where(den > 0, 100.0 * s[:, 0] / np.maximum(den, 1), 0.0)
-    d = iou(b[idx]) - iou(a[idx])
-    lo, hi = np.percentile(d, [2.5, 97.5])
-    return {"delta": float(delta), "lo": float(lo), "hi": float(hi), "p_not_better": float(np.mean(d <= 0))}
+    out = _result(predictor, data, folder, counts[0], infer[0], t0)
+    if per_image:
+        out["per_image_counts"] = counts[0].tolist()
+    return out
 
 
 def compare_folder(model_a, model_b, folder: str | Path, input_size: tuple[int, int] | None = None, *,

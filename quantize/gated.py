@@ -12,8 +12,10 @@ alone in FP32, on calibration images), and the gate is checked again. Calibratio
 tensor ranges are cached). The first passing attempt is shipped, else the one with the smallest
 drop (fewest exclusions on ties).
 
-The gate itself is :func:`passes_gate`: text IoU may drop at most ``max_iou_drop`` points against
-the FP32 model on the validation images.
+The gate itself is :func:`passes_gate`: the FP32 -> INT8 text IoU drop on the validation images,
+with a 95 % paired bootstrap interval over those images (``edge.evaluation.bootstrap``), must have
+its upper end at most ``max_iou_drop`` points. A point estimate cannot gate a point: on 50 images
+an approximation that measured -0.02 points dropped 1.7 on 250 unseen ones.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ from typing import Any, Callable
 import onnx
 
 from edge.durable import write_atomic
+from edge.evaluation.bootstrap import paired_iou_difference
 from quantize.presets import QuantPreset
 
 __all__ = ["SELU_MODES", "passes_gate", "GatedResult", "quantize_gated"]
@@ -35,15 +38,27 @@ __all__ = ["SELU_MODES", "passes_gate", "GatedResult", "quantize_gated"]
 SELU_MODES = ("auto", "approx", "exact")
 
 
-def passes_gate(drop_points: float, max_iou_drop: float) -> bool:
-    """The accuracy gate: INT8 text IoU at most ``max_iou_drop`` points below FP32's."""
-    return drop_points <= max_iou_drop
+def passes_gate(drop_upper_points: float, max_iou_drop: float) -> bool:
+    """The accuracy gate: the upper end of the 95 % interval of FP32 - INT8 text IoU (points) is at
+    most ``max_iou_drop``."""
+    return drop_upper_points <= max_iou_drop
+
+
+def iou_drop(fp32: dict, int8: dict, boot: int = 4000) -> dict:
+    """FP32 - INT8 text IoU in points with its 95 % paired bootstrap interval, from two
+    evaluations of the same images that carry ``per_image_counts``."""
+    d = paired_iou_difference(int8["per_image_counts"], fp32["per_image_counts"], boot)
+    return {"drop": round(d["delta"], 3), "drop_95": [round(d["lo"], 3), round(d["hi"], 3)], "bootstrap": boot}
+
+
+def _without_counts(acc: dict | None) -> dict | None:
+    return None if acc is None else {k: v for k, v in acc.items() if k != "per_image_counts"}
 
 
 @dataclass
 class GatedResult:
-    attempts: list[dict]            # per attempt: excluded, int8_iou, text_iou_drop_points, passed, path, qinfo,
-    #                                 accuracy, and "next" (what the following attempt changed)
+    attempts: list[dict]            # per attempt: excluded, int8_iou, text_iou_drop_points, text_iou_drop_95,
+    #                                 passed, path, qinfo, accuracy, and "next" (what the following attempt changed)
     best: dict                      # the attempt to ship
     fp32_accuracy: dict | None      # the FP32 model on the validation images (None: no gate)
     sensitivity: dict | None        # measured once, when the gate first failed
@@ -57,7 +72,8 @@ class GatedResult:
             **({"sensitivity": {"baseline_sqnr_db": s["baseline_sqnr_db"], "images": s["images"],
                                 "top": s["ranking"][:8]}} if s else {}),
             "attempts": [{"selu": a["qinfo"]["selu"], "excluded": a["excluded"], "int8_iou": a["int8_iou"],
-                          "text_iou_drop_points": a["text_iou_drop_points"], "passed": a["passed"],
+                          "text_iou_drop_points": a["text_iou_drop_points"],
+                          "text_iou_drop_95": a["text_iou_drop_95"], "passed": a["passed"],
                           **({"then_exact_selu": True} if a.get("next") == {"selu": "exact"} else
                              {"then_excluded": a["next"]} if "next" in a else {})} for a in self.attempts]}
 
@@ -72,14 +88,15 @@ def quantize_gated(source: Path, workdir: Path, calib: list, preset: QuantPreset
 
     ``workdir`` holds the attempts (``model.int8.<k>.onnx``), the pre-processed float model and the
     cached calibration ranges. ``evaluate(path, label)`` gives a model's text IoU etc. on the
-    validation images (None: no gate, one attempt); ``float_path`` is the FP32 model it is compared
+    validation images with ``per_image_counts`` (None: no gate, one attempt); ``float_path`` is the
+    FP32 model it is compared
     with. ``stamp(model, extra)`` writes the exported model's metadata plus ``extra`` (the preset,
     the SELU approximation) into each attempt."""
     from quantize.static import quantize_model
 
     excluded = list(exclude_nodes)
     attempts: list[dict] = []
-    fp32_acc: dict | None = None
+    fp32_acc: dict | None = None         # with per-image counts
     sensitivity: dict | None = None
     ranked: list[dict] = []
     approx = selu == "approx" or (selu == "auto" and evaluate is not None)
@@ -106,15 +123,17 @@ def quantize_gated(source: Path, workdir: Path, calib: list, preset: QuantPreset
             if fp32_acc is None:
                 fp32_acc = evaluate(float_path, "fp32")
             acc = evaluate(out_k, "int8")
-        drop = round(fp32_acc["iou"] - acc["iou"], 3) if acc else None
-        att = {"excluded": list(excluded), "int8_iou": acc["iou"] if acc else None, "text_iou_drop_points": drop,
-               "passed": None if acc is None else passes_gate(drop, max_iou_drop), "path": out_k, "qinfo": qinfo,
-               "accuracy": acc}
+        gap = iou_drop(fp32_acc, acc) if acc else None
+        att = {"excluded": list(excluded), "int8_iou": acc["iou"] if acc else None,
+               "text_iou_drop_points": gap["drop"] if gap else None, "text_iou_drop_95": gap["drop_95"] if gap else None,
+               "passed": None if gap is None else passes_gate(gap["drop_95"][1], max_iou_drop), "path": out_k,
+               "qinfo": qinfo, "accuracy": _without_counts(acc)}
         attempts.append(att)
-        if acc is not None:
+        if gap is not None:
             log(f"int8 attempt {k + 1}: SELU {qinfo['selu']}, {len(excluded)} node(s) kept FP32"
                 f"{' (' + ', '.join(excluded) + ')' if excluded else ''}: text IoU {acc['iou']:.2f} % "
-                f"(drop {drop:.2f} points)")
+                f"(drop {gap['drop']:.2f} points, 95 % interval {gap['drop_95'][0]:.2f} to {gap['drop_95'][1]:.2f}; "
+                f"{'passes' if att['passed'] else 'fails'}: upper end <= {max_iou_drop})")
         if approx and selu == "auto" and att["passed"] is False:
             log("int8: the SELU approximation fails the accuracy gate; quantizing again with exact SELU")
             att["next"] = {"selu": "exact"}
@@ -139,6 +158,6 @@ def quantize_gated(source: Path, workdir: Path, calib: list, preset: QuantPreset
             f"{sensitivity['baseline_sqnr_db']} -> {pick['sqnr_db']} dB with it in FP32 alone")
         excluded.append(pick["node"])
     best = next((a for a in attempts if a["passed"]), None) or min(
-        attempts, key=lambda a: (a["text_iou_drop_points"] if a["text_iou_drop_points"] is not None else 0.0,
+        attempts, key=lambda a: (a["text_iou_drop_95"][1] if a["text_iou_drop_95"] is not None else 0.0,
                                  len(a["excluded"])))
-    return GatedResult(attempts, best, fp32_acc, sensitivity, pre)
+    return GatedResult(attempts, best, _without_counts(fp32_acc), sensitivity, pre)

@@ -153,6 +153,7 @@ sources = [{{ kind = "images", path = "{photos}" }}]
     return cfg
 
 
+@pytest.mark.slow
 def test_a_distilled_run_caches_its_teacher_once(tmp_path, capsys):
     cfg = load_config(_recipe(tmp_path, 1.0))
     summary = train(cfg, tmp_path / "run", progress=False)
@@ -170,6 +171,7 @@ def test_a_distilled_run_caches_its_teacher_once(tmp_path, capsys):
     assert all(np.isfinite(r["loss"]) for r in logs if r["kind"] == "train")
 
 
+@pytest.mark.slow
 def test_without_a_teacher_the_unlabelled_frames_are_left_out(tmp_path, capsys):
     cfg = load_config(_recipe(tmp_path, 0.0))
     train(cfg, tmp_path / "run", progress=False)

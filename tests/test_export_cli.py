@@ -111,8 +111,13 @@ def test_int8_export_writes_both_models_and_reports(work, int8_run):
     acc = rep["accuracy"]
     assert acc["fp32"]["images"] == 2 and acc["text_iou_drop_points"] == pytest.approx(
         acc["fp32"]["iou"] - acc["int8"]["iou"], abs=1e-3)
+    # the gate judges the upper end of the drop's paired bootstrap interval, and says so
+    lo, hi = acc["text_iou_drop_95"]
+    assert lo <= acc["text_iou_drop_points"] <= hi and acc["passed"] == (hi <= acc["max_iou_drop"])
+    assert "per_image_counts" not in acc["fp32"]
     assert rep["latency"]["fp32"]["intra_op_spinning"] is False and rep["latency"]["int8"]["threads"] == 2
     md = (out / "export-report.md").read_text()
+    assert f"95 % paired bootstrap interval over the images {lo} to {hi}" in md
     for heading in ("Parity", "Coverage after ONNX Runtime optimisation", "Per-layer quantization error",
                     "Accuracy gate", "Quick latency"):
         assert heading in md
@@ -160,7 +165,7 @@ def test_auto_exclude_keeps_the_most_sensitive_nodes_fp32_until_the_gate_passes_
     assert attempts[1]["excluded"] == [top[0]["node"]] and top[0]["gain_db"] >= top[-1]["gain_db"]
     assert all(a["passed"] is False for a in attempts)
     chosen = attempts[ae["chosen_attempt"] - 1]
-    assert chosen["text_iou_drop_points"] == min(a["text_iou_drop_points"] for a in attempts)
+    assert chosen["text_iou_drop_95"][1] == min(a["text_iou_drop_95"][1] for a in attempts)
     assert rep["int8"]["nodes_excluded"] == chosen["excluded"]
     assert rep["accuracy"]["int8"]["iou"] == chosen["int8_iou"]
     md = (out / "export-report.md").read_text()

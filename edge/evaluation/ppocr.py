@@ -46,17 +46,6 @@ def peer_model_path(kind: str = "det") -> Path:
     return path
 
 
-def _session(path: Path, threads: int):
-    import onnxruntime as ort
-
-    so = ort.SessionOptions()
-    so.intra_op_num_threads = int(threads)
-    so.inter_op_num_threads = 1
-    so.log_severity_level = 3
-    so.add_session_config_entry("session.intra_op.allow_spinning", "0")
-    return ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
-
-
 def _multiple_of_32(v: float) -> int:
     return max(32, int(round(v / 32) * 32))
 
@@ -87,7 +76,9 @@ class PPOCRDetector:
                          "unclip_ratio": unclip_ratio}
         self._post = DBPostProcess(thresh=thresh, box_thresh=box_thresh, max_candidates=1000,
                                    unclip_ratio=unclip_ratio, score_mode="fast", use_dilation=True)
-        self.session = _session(self.path, threads)
+        from edge.onnx_session import make_session
+
+        self.session = make_session(self.path, threads)
         self._input = self.session.get_inputs()[0].name
 
     def network_size(self, image_shape: tuple[int, ...]) -> tuple[int, int]:

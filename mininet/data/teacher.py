@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import sys
 import time
 from pathlib import Path
@@ -25,6 +24,8 @@ from typing import Callable, Iterable
 
 import cv2
 import numpy as np
+
+from edge.durable import write_atomic
 
 __all__ = ["NO_TEACHER", "TEACHER_SCALE", "TeacherTargets", "image_key", "teacher_from_config"]
 
@@ -70,10 +71,10 @@ class TeacherTargets:
                 return t
         t = self._compute(image)
         self.dir.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp.png")
-        if not cv2.imwrite(str(tmp), t):
-            raise OSError(f"cannot write teacher target {tmp} (disk full?)")
-        os.replace(tmp, path)
+        ok, png = cv2.imencode(".png", t)
+        if not ok:
+            raise ValueError(f"cannot encode the teacher target of {path.name}")
+        write_atomic(path, png.tobytes())
         return t
 
     def targets(self, images: Iterable[np.ndarray], total: int | None = None,

@@ -203,10 +203,14 @@ def _plot(log_path: Path, png_path: Path) -> None:
         ax2.plot(vi, [val_pts[i] for i in vi], "o-", color="tab:red", label=f"val {key}")
         ax2.set_ylabel(f"validation {key} (%)", color="tab:red")
     fig.tight_layout()
-    tmp = png_path.with_name(f".{png_path.name}.tmp.png")
-    fig.savefig(tmp, dpi=100)
+    import io
+
+    from edge.durable import write_atomic
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=100)
     plt.close(fig)
-    os.replace(tmp, png_path)
+    write_atomic(png_path, buf.getvalue())
 
 
 def _rng_state(device: torch.device) -> dict:
