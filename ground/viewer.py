@@ -30,7 +30,7 @@ log = logging.getLogger(__name__)
 VIEWER_PATH = "/viewer/"
 STATIC_DIR = Path(__file__).with_name("static")
 _STATIC = {"": ("index.html", "text/html; charset=utf-8"), "viewer.js": ("viewer.js", "text/javascript; charset=utf-8"),
-           "viewer.css": ("viewer.css", "text/css; charset=utf-8")}
+           "viewer.css": ("viewer.css", "text/css; charset=utf-8"), "icon.svg": ("icon.svg", "image/svg+xml")}
 _NAME = re.compile(NAME_PATTERN)
 _SEGMENT = r"[A-Za-z0-9_.-]{1,64}"  # each one is then checked against NAME_PATTERN (no dot-only names)
 _ROUTE = re.compile(rf"^/v1/vehicles/(?P<v>{_SEGMENT})(?:/(?P<what>keyframes|track|stats)"

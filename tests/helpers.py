@@ -5,6 +5,7 @@
 * data: JPEGs of noise, a textured panorama to pan over, an ICDAR-layout folder, synthetic
   .tlog flights, a tiny ONNX "segmenter" whose text class is pure red;
 * security: a throwaway CA (openssl) and secret files with the right mode;
+* a real browser: Debian's headless Chromium driven over the DevTools protocol (no driver package);
 * and (run as a script) the outbox writer that the kill -9 test shoots.
 """
 
@@ -448,6 +449,178 @@ def synthetic_flight(t0_unix=1.7e9):
         msgs.append((t0_unix + t + delay, mavlink2.MAVLink_local_position_ned_message(boot_ms, 2.0 * t, 0.0, -10.0, 2, 0, 0)))
     msgs.sort(key=lambda m: m[0])
     return msgs
+
+
+# -- a real browser ----------------------------------------------------------------------------
+
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+CHROMIUM_FLAGS = ("--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+                  "--disable-background-networking", "--disable-component-update", "--disable-sync")
+
+
+class Chromium:
+    """Debian's headless Chromium, driven over the DevTools protocol on a pipe
+    (``--remote-debugging-pipe``: JSON messages ending in NUL, on the browser's fds 3 and 4), so no
+    driver package and no debugging port. :meth:`page` opens a tab in a fresh browser context,
+    with its own cookies and storage: to a site, a new browser."""
+
+    def __init__(self, workdir: Path, width: int = 1400, height: int = 900):
+        if CHROMIUM is None:
+            pytest.skip("chromium not installed (Debian package 'chromium', scripts/system-packages.txt)")
+        import tempfile
+
+        self.width, self.height = width, height
+        profile = Path(tempfile.mkdtemp(prefix="chromium-profile-", dir=workdir))
+        ours_r, chrome_w = os.pipe()
+        chrome_r, ours_w = os.pipe()
+
+        def to_fds_3_and_4():  # in the child, before exec
+            a, b = os.dup(chrome_r), os.dup(chrome_w)
+            os.dup2(a, 3)
+            os.dup2(b, 4)
+
+        self.log = profile.with_suffix(".log")
+        with open(self.log, "wb") as log:
+            self.proc = subprocess.Popen(
+                [CHROMIUM, *CHROMIUM_FLAGS, "--remote-debugging-pipe", f"--user-data-dir={profile}",
+                 f"--window-size={width},{height}", "about:blank"],
+                pass_fds=(3, 4), preexec_fn=to_fds_3_and_4, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                stderr=log)
+        os.close(chrome_r)
+        os.close(chrome_w)
+        self._r, self._w = ours_r, ours_w
+        self._buf = b""
+        self._id = 0
+        self.events: list[dict] = []
+
+    def call(self, method: str, params: dict | None = None, session: str | None = None, timeout: float = 30.0) -> dict:
+        import select
+
+        self._id += 1
+        mid = self._id
+        msg = {"id": mid, "method": method, "params": params or {}, **({"sessionId": session} if session else {})}
+        data = json.dumps(msg).encode() + b"\0"
+        while data:
+            data = data[os.write(self._w, data):]
+        end = time.monotonic() + timeout
+        while True:
+            while b"\0" in self._buf:
+                raw, _, self._buf = self._buf.partition(b"\0")
+                m = json.loads(raw)
+                if m.get("id") == mid:
+                    if "error" in m:
+                        raise RuntimeError(f"chromium {method}: {m['error'].get('message')}")
+                    return m.get("result", {})
+                self.events.append(m)
+            ready, _, _ = select.select([self._r], [], [], max(0.0, end - time.monotonic()))
+            if not ready:
+                raise TimeoutError(f"chromium did not answer {method} within {timeout} s")
+            chunk = os.read(self._r, 1 << 20)
+            if not chunk:
+                raise RuntimeError(f"chromium exited: {self.log.read_text(errors='replace')[-800:]}")
+            self._buf += chunk
+
+    def page(self) -> "BrowserPage":
+        ctx = self.call("Target.createBrowserContext")["browserContextId"]
+        target = self.call("Target.createTarget", {"url": "about:blank", "browserContextId": ctx})["targetId"]
+        return BrowserPage(self, self.call("Target.attachToTarget", {"targetId": target, "flatten": True})["sessionId"])
+
+    def close(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(10)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(10)
+        for fd in (self._r, self._w):
+            try:
+                os.close(fd)
+            except OSError:
+                pass
+
+
+class BrowserPage:
+    """One tab: navigate, run script, wait for a condition, click with the mouse, screenshot."""
+
+    def __init__(self, browser: Chromium, session: str):
+        self.browser, self.session = browser, session
+        for domain in ("Page", "Runtime", "Network", "Log"):
+            self.call(f"{domain}.enable")
+        self.call("Emulation.setDeviceMetricsOverride",
+                  {"width": browser.width, "height": browser.height, "deviceScaleFactor": 1, "mobile": False})
+
+    def call(self, method: str, params: dict | None = None, timeout: float = 30.0) -> dict:
+        return self.browser.call(method, params, self.session, timeout)
+
+    def goto(self, url: str, timeout: float = 30.0) -> None:
+        from urllib.parse import urlsplit
+
+        origin = "{0.scheme}://{0.netloc}".format(urlsplit(url))
+        self.call("Page.navigate", {"url": url})
+        self.wait(f"location.origin === {json.dumps(origin)} && document.readyState === 'complete'", timeout,
+                  f"{origin} to load")
+
+    def eval(self, expression: str, timeout: float = 30.0):
+        r = self.call("Runtime.evaluate", {"expression": expression, "awaitPromise": True, "returnByValue": True},
+                      timeout)
+        if "exceptionDetails" in r:
+            d = r["exceptionDetails"]
+            raise RuntimeError(f"page script failed: {d.get('exception', {}).get('description') or d.get('text')}")
+        return r["result"].get("value")
+
+    def wait(self, expression: str, timeout: float = 20.0, what: str | None = None):
+        end = time.monotonic() + timeout
+        while True:
+            value = self.eval(expression)
+            if value:
+                return value
+            if time.monotonic() > end:
+                raise TimeoutError(f"waited {timeout:g} s for {what or expression}; it is {value!r}")
+            time.sleep(0.1)
+
+    def click(self, selector: str) -> None:
+        """A real mouse click (move, press, release) on the middle of the first match of ``selector``."""
+        at = self.eval(f"""(() => {{ const e = document.querySelector({json.dumps(selector)});
+            if (!e) return null; e.scrollIntoView({{block: "center"}}); const r = e.getBoundingClientRect();
+            return [r.left + r.width / 2, r.top + r.height / 2]; }})()""")
+        if at is None:
+            raise LookupError(f"nothing on the page matches {selector!r}")
+        for kind in ("mouseMoved", "mousePressed", "mouseReleased"):
+            self.call("Input.dispatchMouseEvent", {"type": kind, "x": at[0], "y": at[1], "button": "left",
+                                                   "buttons": 1 if kind == "mousePressed" else 0, "clickCount": 1})
+
+    def type_into(self, selector: str, text: str) -> None:
+        self.eval(f"document.querySelector({json.dumps(selector)}).focus()")
+        self.call("Input.insertText", {"text": text})
+
+    def press(self, key: str) -> None:
+        for kind in ("keyDown", "keyUp"):
+            self.call("Input.dispatchKeyEvent", {"type": kind, "key": key, "code": key})
+
+    def screenshot(self, path: Path) -> Path:
+        import base64
+
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_bytes(base64.b64decode(self.call("Page.captureScreenshot", {"format": "png"})["data"]))
+        return path
+
+    def _events(self, method: str) -> list[dict]:
+        return [e["params"] for e in self.browser.events if e.get("sessionId") == self.session and e.get("method") == method]
+
+    @property
+    def requests(self) -> list[str]:
+        """Every URL this tab asked for (Network.requestWillBeSent)."""
+        return [p["request"]["url"] for p in self._events("Network.requestWillBeSent")]
+
+    @property
+    def errors(self) -> list[str]:
+        """Script exceptions and the browser's error log (failed loads, CSP violations)."""
+        return ([p["exceptionDetails"].get("text", "") + " " + str(p["exceptionDetails"].get("exception", {})
+                                                                     .get("description", ""))
+                 for p in self._events("Runtime.exceptionThrown")]
+                + [f"{p['entry'].get('source')}: {p['entry'].get('text')} {p['entry'].get('url', '')}"
+                   for p in self._events("Log.entryAdded") if p["entry"].get("level") == "error"])
 
 
 if __name__ == "__main__":

@@ -352,6 +352,7 @@ function drawTrack(track) {
 function closeDetail() {
   state.selected = null;
   $("detail").hidden = true;
+  document.body.classList.remove("with-detail");
   document.querySelectorAll(".tile.selected, #track .kf.selected").forEach((n) => n.classList.remove("selected"));
 }
 
@@ -392,8 +393,8 @@ async function showDetail(id) {
   const groups = [
     ["Time", [
       ["captured (drone clock)", utc(k.created)],
-      ["camera time", k.time_utc_us ? utc(k.time_utc_us / 1e6) : "–"],
-      ["stream time", k.t === null ? "–" : `${num(k.t, 3)} s`],
+      ["autopilot clock", k.time_utc_us ? utc(k.time_utc_us / 1e6) : "–"],
+      ["camera stream time", k.t === null ? "–" : `${num(k.t, 3)} s`],
       ["received", `${utc(rec.time)} via ${rec.via || "?"}`],
     ]],
     ["Pose", [
@@ -435,6 +436,7 @@ async function showDetail(id) {
   }
   $("detail-raw").textContent = JSON.stringify({ meta: k.meta, extra: k.extra }, null, 1);
   $("detail").hidden = false;
+  document.body.classList.add("with-detail");
 }
 
 // -- wiring -------------------------------------------------------------------------------------------
