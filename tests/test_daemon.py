@@ -289,9 +289,9 @@ threads = 1
     assert len(caps) >= 3
     idx = [c.image_index for c in caps]
     assert idx == sorted(idx) and len(set(idx)) == len(idx)
-    geo = [c for c in caps if c.lat != 0]
+    geo = [c for c in caps if c.lat != 2**31 - 1]  # INT32_MAX: position unknown (tests/test_camera_protocol.py)
     assert geo and all(abs(c.lat / 1e7 + 35.362) < 0.01 for c in geo)
-    assert all(c.file_url.startswith("outbox:") for c in caps)
+    assert all(c.file_url.startswith("mininet-edge://drone/") for c in caps)
 
 
 def test_threads_and_pinning_come_from_the_profile(tmp_path):

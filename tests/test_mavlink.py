@@ -1,4 +1,5 @@
-"""edge.mavlink over UDP loopback: a fake autopilot and a fake ground station talk to the daemon's link."""
+"""edge.mavlink over UDP loopback: a fake autopilot talks to the daemon's link and telemetry (the camera
+component is tests/test_camera_protocol.py)."""
 
 from __future__ import annotations
 
@@ -10,8 +11,7 @@ import time
 
 import pytest
 
-from edge.mavlink import (CameraComponent, MavlinkError, MavlinkLink, Telemetry, TimesyncFilter,
-                          mavlink, parse_connection)
+from edge.mavlink import MavlinkError, MavlinkLink, Telemetry, TimesyncFilter, mavlink, parse_connection
 from edge.pose import quat_from_euler
 from helpers import free_udp_port
 from pymavlink import mavutil
@@ -158,61 +158,6 @@ def test_autopilot_telemetry_timesync_rates_and_loss(link):
     tel.stop()
 
 
-def test_camera_component_heartbeat_capture_and_rerequest(link):
-    """A ground station sees our camera HEARTBEAT and CAMERA_IMAGE_CAPTURED, and can re-request one."""
-    healthy = threading.Event()
-    cam = CameraComponent(link, None, healthy=healthy.is_set, heartbeat_hz=10, next_index=7)
-    link.start()
-    gcs = mavutil.mavlink_connection(f"udpout:127.0.0.1:{link.port}", source_system=255, source_component=190)
-    got: list = []
-    stop = threading.Event()
-
-    def gcs_loop():
-        while not stop.is_set():
-            gcs.mav.heartbeat_send(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0)
-            while (m := gcs.recv_msg()) is not None:
-                if m.get_srcComponent() == 100:
-                    got.append(m)
-            time.sleep(0.02)
-
-    th = threading.Thread(target=gcs_loop, daemon=True)
-    th.start()
-    cam.start()
-    try:
-        assert wait_for(lambda: link.stats.received > 0)  # the GCS is now a known peer of udpin
-        time.sleep(0.3)
-        assert not [m for m in got if m.get_type() == "HEARTBEAT"], "heartbeat sent while unhealthy"
-        healthy.set()
-        assert wait_for(lambda: any(m.get_type() == "HEARTBEAT" for m in got))
-        hb = next(m for m in got if m.get_type() == "HEARTBEAT")
-        assert hb.type == mavlink.MAV_TYPE_CAMERA and hb.autopilot == mavlink.MAV_AUTOPILOT_INVALID
-
-        class P:
-            lat, lon, alt, relative_alt = -35.3627, 149.1654, 600.5, 15.25
-            q = (1.0, 0.0, 0.0, 0.0)
-
-        cam.image_captured(time.monotonic(), P(), file_url="outbox://42")
-        cam.image_captured(time.monotonic(), None)
-        assert wait_for(lambda: len([m for m in got if m.get_type() == "CAMERA_IMAGE_CAPTURED"]) == 2)
-        caps = [m for m in got if m.get_type() == "CAMERA_IMAGE_CAPTURED"]
-        assert [c.image_index for c in caps] == [7, 8]
-        assert caps[0].lat == -353627000 and caps[0].relative_alt == 15250 and caps[0].file_url == "outbox://42"
-        assert math.isnan(caps[1].q[0]) and caps[1].lat == 0
-        # Re-request index 7 (lost on the link) and ask for CAMERA_INFORMATION.
-        gcs.mav.command_long_send(1, 100, mavlink.MAV_CMD_REQUEST_MESSAGE, 0, 263, 7, 0, 0, 0, 0, 0)
-        gcs.mav.command_long_send(1, 100, mavlink.MAV_CMD_REQUEST_MESSAGE, 0, 259, 0, 0, 0, 0, 0, 0)
-        assert wait_for(lambda: len([m for m in got if m.get_type() == "CAMERA_IMAGE_CAPTURED"]) == 3)
-        assert [m for m in got if m.get_type() == "CAMERA_IMAGE_CAPTURED"][-1].image_index == 7
-        assert wait_for(lambda: any(m.get_type() == "CAMERA_INFORMATION" for m in got))
-        acks = [m for m in got if m.get_type() == "COMMAND_ACK"]
-        assert len(acks) >= 2 and all(a.result == mavlink.MAV_RESULT_ACCEPTED for a in acks)
-    finally:
-        stop.set()
-        th.join(2)
-        cam.stop()
-        gcs.close()
-
-
 def test_garbage_bytes_never_crash_the_reader(link):
     seen = []
     link.add_handler("HEARTBEAT", lambda m, t: seen.append(m))
@@ -275,23 +220,3 @@ def test_autopilot_reboot_resets_clock_and_rerequests_rates():
     other = mavlink.MAVLink(None, srcSystem=1, srcComponent=154)
     lk.dispatch(_packed(other, other.attitude_encode(2_000, 0, 0, 0, 0, 0, 0)), 101.1)
     assert len(stamps) == 3
-
-
-def test_capture_quaternion_is_vehicle_attitude_composed_with_the_mount(link):
-    from edge.mavlink.camera_component import quat_multiply
-
-    link.send = lambda fn: True  # not opened; only the composition is checked
-    down = quat_from_euler(0.0, math.radians(-90), 0.0)
-    cam = CameraComponent(link, None, heartbeat_hz=0, mount_q=down)
-
-    class P:
-        lat, lon, alt, relative_alt = 1.0, 2.0, 3.0, None
-        q = quat_from_euler(0.0, 0.0, math.radians(90))  # heading east
-
-    c = cam.image_captured(time.monotonic(), P())
-    assert c.q == pytest.approx(quat_multiply(P.q, down))
-    # Level camera pitched down, vehicle yawed 90°: the camera's optical axis (body x) points down.
-    w, x, y, z = c.q
-    axis_x = (1 - 2 * (y * y + z * z), 2 * (x * y + w * z), 2 * (x * z - w * y))
-    assert axis_x == pytest.approx((0.0, 0.0, 1.0), abs=1e-9)  # NED: +z is down
-    assert c.relative_alt_mm == 0 and c.alt_mm == 3000  # unknown relative altitude is 0, not a crash

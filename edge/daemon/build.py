@@ -15,6 +15,7 @@ import math
 import os
 import time
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Callable
 
 from edge.camera import Camera, CameraError
@@ -22,7 +23,7 @@ from edge.daemon.config import CameraSection, DaemonConfig, MavlinkSection, Mode
 
 __all__ = ["DaemonError", "resolve_threads", "pin_current_thread", "load_segmenter", "build_selector",
            "open_outbox", "build_uplink", "feed_radio_status", "open_camera", "buffer_cap", "auto_buffer", "grown_buffer",
-           "MavlinkParts", "open_mavlink", "AUTO_BUFFER_MAX_BYTES"]
+           "MavlinkParts", "open_mavlink", "capture_log_path", "file_url_for", "AUTO_BUFFER_MAX_BYTES"]
 
 log = logging.getLogger("edge.daemon")
 
@@ -175,13 +176,48 @@ class MavlinkParts:
     camera_component: Any
 
 
-def open_mavlink(m: MavlinkSection, camera: Camera, mount_rpy_deg, next_index: int,
-                 healthy: Callable[[], bool]) -> MavlinkParts:
-    """The link (signed when a key is set), telemetry feeding the pose buffer, and the camera component."""
+def capture_log_path(cfg: DaemonConfig) -> Path:
+    """``[mavlink] capture_log``, else captures.db in the state directory: beside the outbox's
+    directory (/var/lib/mininet-edge/captures.db with the default outbox)."""
+    return Path(cfg.mavlink.capture_log or Path(cfg.outbox.root).parent / "captures.db")
+
+
+def file_url_for(cfg: DaemonConfig) -> Callable[[str, int], str]:
+    """CAMERA_IMAGE_CAPTURED.file_url of outbox item ``id``: ``[mavlink] file_url`` (a template with
+    {vehicle}, {id}, {index}); else, with an HTTP uplink, the item under the receiver's URL it is
+    POSTed to (``<url>/<vehicle>/<id>.jpg``, fetchable once delivered); else the scheme
+    ``mininet-edge://<vehicle>/<id>`` that the ground viewer resolves (docs/daemon.md)."""
+    template = cfg.mavlink.file_url
+    if not template:
+        url = str(cfg.uplink.settings.get("url", "")) if cfg.uplink.transport == "http" else ""
+        if not url and cfg.uplink.transport == "http":
+            from edge.outbox.transports import transport_config
+
+            url = transport_config("http", cfg.uplink.settings).url  # its default
+        template = (url.rstrip("/").replace("{", "{{").replace("}", "}}") + "/{vehicle}/{id}.jpg" if url
+                    else "mininet-edge://{vehicle}/{id}")
+    vehicle = cfg.outbox.vehicle
+    return lambda item_id, index: template.format(vehicle=vehicle, id=item_id, index=index)
+
+
+def open_mavlink(cfg: DaemonConfig, camera: Camera, healthy: Callable[[], bool],
+                 request_capture: Callable[[], bool], capacity_mib: Callable[[], float]) -> MavlinkParts:
+    """The link (signed when a key is set), telemetry feeding the pose buffer, and the camera
+    component with its capture log (``request_capture``: the operator's trigger)."""
     from edge.mavlink import CameraComponent, MavlinkError, MavlinkLink, Telemetry, TimesyncFilter
+    from edge.mavlink.capture_log import CaptureLog, CaptureLogError
     from edge.pose import PoseBuffer, quat_from_euler
     from edge.security.mavlink_signing import MavlinkSigning
 
+    m = cfg.mavlink
+    file_url = file_url_for(cfg)
+    try:
+        captures = CaptureLog(capture_log_path(cfg), file_url)
+    except CaptureLogError as e:
+        raise DaemonError(f"{e} (set [mavlink] capture_log to a writable path)") from None
+    if captures.recovered:
+        log.warning("daemon: %d capture(s) of the last run were never finalised; kept with time and position "
+                    "unknown", captures.recovered)
     try:
         # Signing (docs/security.md) is set up on open, before the first byte is sent.
         signing = MavlinkSigning.from_config(m)
@@ -189,6 +225,7 @@ def open_mavlink(m: MavlinkSection, camera: Camera, mount_rpy_deg, next_index: i
                            on_open=[signing.setup] if signing else [])
         link.open()
     except (MavlinkError, ValueError) as e:
+        captures.close()
         raise DaemonError(str(e)) from None
     pb = PoseBuffer(maxlen=4096, max_gap_s=1.0)
     telemetry = Telemetry(link, rates_hz=m.rates, timesync_hz=m.timesync_hz, timeout_s=m.telemetry_timeout_s,
@@ -196,8 +233,9 @@ def open_mavlink(m: MavlinkSection, camera: Camera, mount_rpy_deg, next_index: i
     telemetry.on_attitude.append(lambda t, q: t is not None and pb.add_quaternion(t, q))
     telemetry.on_position.append(lambda t, lat, lon, alt, rel: t is not None and pb.add_global(t, lat, lon, alt, rel))
     telemetry.on_local.append(lambda t, x, y, z: t is not None and pb.add_local_ned(t, x, y, z))
-    roll, pitch, yaw = (math.radians(a) for a in mount_rpy_deg)
-    component = CameraComponent(link, telemetry, healthy=healthy, heartbeat_hz=m.heartbeat_hz,
-                                next_index=next_index, resolution=camera.frame_size,
-                                mount_q=tuple(quat_from_euler(roll, pitch, yaw)))
+    roll, pitch, yaw = (math.radians(a) for a in cfg.camera.mount_rpy_deg)
+    component = CameraComponent(link, telemetry, capture_log=captures, healthy=healthy, heartbeat_hz=m.heartbeat_hz,
+                                resolution=camera.frame_size, mount_q=tuple(quat_from_euler(roll, pitch, yaw)),
+                                pose_at=pb.at, request_capture=request_capture, file_url=file_url,
+                                capacity_mib=capacity_mib, pose_wait_s=m.pose_wait_s, resend_hz=m.resend_hz)
     return MavlinkParts(link, signing, telemetry, pb, component)

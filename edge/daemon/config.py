@@ -119,6 +119,14 @@ def _message_names(v) -> bool:
     return all(isinstance(x, str) for x in v)
 
 
+def _url_template_ok(v: str) -> bool:
+    try:
+        v.format(vehicle="v", id="i", index=0)
+    except (KeyError, IndexError, ValueError):
+        return False
+    return len(v) <= 205  # CAMERA_IMAGE_CAPTURED.file_url
+
+
 @dataclass(frozen=True)
 class MavlinkSection:
     enabled: bool = key(True, types=(bool,))
@@ -138,6 +146,14 @@ class MavlinkSection:
     signing_allow_unsigned: list = key(types=(list,), factory=lambda: ["RADIO_STATUS"], check=_message_names,
                                        means="a list of message names")
     signing_link_id: int = key(0, types=(int,), check=lambda v: 0 <= v <= 255, means="in 0..255")
+    # The camera (edge.mavlink.camera_component, docs/daemon.md "Camera component"):
+    # capture_log "" = captures.db in the state directory (beside the outbox's directory);
+    # file_url "" = the item's URL on the HTTP ground receiver, else mininet-edge://{vehicle}/{id}.
+    capture_log: str = key("", types=(str,))
+    file_url: str = key("", types=(str,), check=lambda v: _url_template_ok(v),
+                        means="a URL template using only {vehicle}, {id} and {index}")
+    pose_wait_s: float = key(3.0, types=_NUMBER, check=_nonneg, means=">= 0")
+    resend_hz: float = key(20.0, types=_NUMBER, check=_pos, means="> 0")
 
 
 @dataclass(frozen=True)

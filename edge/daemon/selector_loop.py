@@ -4,12 +4,16 @@ Inference runs here, so the thread pins itself to the inference CPUs. Selected k
 onto the keyframe queue, which blocks when full: a selected keyframe is never dropped. When
 stopped (or when the camera's file ends) the windows still open are decided with the frames
 there are (``KeyframeSelector.finish``), then :data:`~edge.daemon.writer.END` is queued.
+:meth:`SelectorLoop.request_capture` is the operator's trigger (MAVLink IMAGE_START_CAPTURE):
+at the next frame, the best frame since the last keyframe is selected at once
+(``KeyframeSelector.select_now``).
 """
 
 from __future__ import annotations
 
 import logging
 import queue
+import threading
 import time
 from typing import Callable
 
@@ -45,6 +49,16 @@ class SelectorLoop(Worker):
         self.ended = False  # the camera's file ended (not a stop)
         self._pending = None  # a selector swapped in by a reload, taken up between frames
         self._times: list[float] = []
+        self._captures_asked = 0  # operator triggers not yet answered with a keyframe
+        self._ask_lock = threading.Lock()
+
+    def request_capture(self) -> bool:
+        """Ask for a keyframe now (the best frame since the last one); False when frames do not flow."""
+        if not self.alive or self.error is not None:
+            return False
+        with self._ask_lock:
+            self._captures_asked += 1
+        return True
 
     def replace_selector(self, selector) -> None:
         """Use ``selector`` from the next frame; the old one decides its open windows first."""
@@ -60,6 +74,13 @@ class SelectorLoop(Worker):
     def _emit(self, keyframes) -> None:
         for kf in keyframes:
             self.keyframes.put(kf)  # blocks when full: never drop a selected keyframe
+
+    def _capture_now(self, kfs: list) -> list:
+        manual = self.selector.select_now("manual")
+        if manual and manual[-1].base_reason == "manual":
+            with self._ask_lock:
+                self._captures_asked -= 1
+        return kfs + manual
 
     def _run(self) -> None:
         pin_current_thread(self.cpus)
@@ -80,6 +101,8 @@ class SelectorLoop(Worker):
                     seen_dropped = self.camera.stats.dropped
                     self.on_drops()
                 kfs = self.selector.push(f.image, f.t, self.pose_at(f.t), source_frame=f.index)
+                if self._captures_asked:
+                    kfs = self._capture_now(kfs)
                 now = time.monotonic()
                 self.frames += 1
                 self.last_frame_mono = now

@@ -88,8 +88,8 @@ class Daemon:
         self.camera.buffer = cfg.camera.buffer or build.auto_buffer(self.camera, self.segmenter, cfg.selection,
                                                                     self._buffer_cap)
         if cfg.mavlink.enabled:
-            self.mavlink = build.open_mavlink(cfg.mavlink, self.camera, cfg.camera.mount_rpy_deg,
-                                              self.outbox.stats().counters.get("enqueued", 0), self.healthy)
+            self.mavlink = build.open_mavlink(cfg, self.camera, self.healthy, self._request_capture,
+                                              self._outbox_room_mib)
             if self.uplink is not None and self.uplink.radio is not None:
                 build.feed_radio_status(self.mavlink.link, self.uplink.radio)
         self.selector_loop = SelectorLoop(self.camera, self.selector, self._keyframes, cpus=self.cpus,
@@ -106,6 +106,18 @@ class Daemon:
         cam.buffer = build.grown_buffer(cam.buffer, self._buffer_cap)
         log.warning("daemon: the selector fell behind (%d frames dropped so far); camera buffer grown to %d",
                     cam.stats.dropped, cam.buffer)
+
+    def _request_capture(self) -> bool:
+        """The operator's trigger (MAVLink IMAGE_START_CAPTURE): a keyframe now, if frames flow."""
+        return self.healthy() and self.selector_loop.request_capture()
+
+    def _outbox_room_mib(self) -> float:
+        """Room left in the outbox (CAMERA_CAPTURE_STATUS.available_capacity)."""
+        try:
+            ob = self.outbox.stats()
+        except Exception:  # closed during shutdown
+            return float("nan")
+        return max(0.0, (ob.max_bytes - ob.bytes) / 2**20)
 
     def _pose_at(self, t: float):
         tel = self.telemetry
@@ -306,6 +318,7 @@ class Daemon:
         self._publish_status()
         if self.mavlink is not None:
             self.mavlink.link.stop()
+            self.mavlink.camera_component.log.close()
         if self.outbox is not None and not unfinished:
             self.outbox.close()
         if unfinished:

@@ -1,5 +1,11 @@
 """The writer: each selected keyframe into the outbox (durable on return), then announced over MAVLink.
 
+Order per keyframe: the camera's capture log gives it the next image index (durable), the
+outbox stores it under a fresh item id with that index in its metadata, then the camera
+component announces it (once its pose is known; see ``edge.mavlink.camera_component``). A
+keyframe the outbox could not store is still announced, as a failed capture, so the indexes a
+ground station sees have no holes.
+
 The policy lives here: what metadata a keyframe carries (:func:`keyframe_meta`) and the priority
 it is sent with (:func:`keyframe_priority`: its semantic score, else its quality score).
 
@@ -12,6 +18,7 @@ from __future__ import annotations
 
 import logging
 import queue
+import uuid
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -39,7 +46,9 @@ def keyframe_meta(kf, *, image_index: int | None, segmenter=None, telemetry=None
     if segmenter is not None:
         meta["model"] = segmenter.info.metadata.get("model_hash", Path(segmenter.info.path).name)
     if telemetry is not None:
-        meta["time_utc_us"] = telemetry.utc_us_at(kf.t)
+        gps = telemetry.gps_utc_us_at(kf.t)
+        meta["time_utc_us"] = gps if gps is not None else telemetry.utc_us_at(kf.t)
+        meta["time_utc_source"] = "gps" if gps is not None else "host"  # the autopilot's GPS time, or our clock
         meta["telemetry"] = telemetry.state()
     return meta
 
@@ -75,29 +84,54 @@ class KeyframeWriter(Worker):
                 return
             self.write(kf)
 
+    def _reserve(self, item_id: str, frame: int) -> int | None:
+        """The image index for the keyframe, or None (not announced) when the capture log fails."""
+        from edge.mavlink.capture_log import CaptureLogError
+
+        cam = self.camera_component
+        if cam is None:
+            return None
+        try:
+            return cam.reserve(item_id)
+        except CaptureLogError as e:
+            log.error("daemon: keyframe %d gets no image index (it is stored, not announced): %s", frame, e)
+            return None
+
+    def _announce(self, index: int | None, kf, item_id: str, stored: bool) -> None:
+        from edge.mavlink.capture_log import CaptureLogError
+
+        if index is None:
+            return
+        try:
+            self.camera_component.image_captured(index, kf.t, kf.pose, stored=stored, item_id=item_id,
+                                                 manual=kf.base_reason == "manual")
+        except CaptureLogError as e:
+            log.error("daemon: capture %d not announced: %s", index, e)
+
     def write(self, kf) -> None:
         from edge.outbox import OutboxError
 
         self.counters.selected += 1
-        cam = self.camera_component
-        meta = keyframe_meta(kf, image_index=cam.next_index if cam is not None else None,
-                             segmenter=self.segmenter(), telemetry=self.telemetry)
+        item_id = uuid.uuid4().hex
+        index = self._reserve(item_id, kf.frame)
+        meta = keyframe_meta(kf, image_index=index, segmenter=self.segmenter(), telemetry=self.telemetry)
         priority = keyframe_priority(kf)
         try:
-            res = self.outbox.enqueue(kf.image, meta, priority)
+            res = self.outbox.enqueue(kf.image, meta, priority, item_id=item_id)
         except (OutboxError, ValueError) as e:
             self.counters.store_failed += 1
             log.error("daemon: keyframe %d not stored: %s", kf.frame, e)
+            self._announce(index, kf, item_id, stored=False)
             return
         except Exception as e:  # a bug must not stop the writer: the selector would block on a full queue
             self.counters.store_failed += 1
             log.exception("daemon: keyframe %d not stored: %s: %s", kf.frame, type(e).__name__, e)
+            self._announce(index, kf, item_id, stored=False)
             return
         if res.stored:
             self.counters.stored += 1
-        if cam is not None:
-            cam.image_captured(kf.t, kf.pose, file_url=f"outbox:{res.id}", ok=res.stored)
+        self._announce(index, kf, item_id, stored=res.stored)
         self.last = LastKeyframe(frame=kf.frame, id=res.id, score=round(float(priority), 4), pose=kf.pose is not None,
-                                 image_index=meta.get("image_index"), source_frame=kf.source_frame)
+                                 image_index=index, source_frame=kf.source_frame)
         log.info("daemon: keyframe frame %d (%s, score %.3f) → outbox %s%s", kf.frame, kf.base_reason,
                  priority, res.id, "" if kf.pose is not None else " (no pose)")

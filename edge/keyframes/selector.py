@@ -280,6 +280,32 @@ class KeyframeSelector:
         """End of stream: decide the pending windows with the frames there are."""
         return self._resolve(final=True)
 
+    def select_now(self, reason: str = "manual") -> list[Keyframe]:
+        """The operator's trigger: a keyframe now, the best of the frames since the last selected
+        one (at most ``max_window``, ending with the latest frame), chosen as the mode chooses.
+        Windows still waiting for their later frames are decided first, with the frames there are.
+        The last keyframe returned is the one asked for; none when no frame arrived since the last
+        selected keyframe (ask again after the next frame)."""
+        out = self._resolve(final=True)
+        if self._first is None:
+            return out
+        idx = self._index
+        floor = self._first if self._last_selected is None else self._last_selected + 1
+        lo = max(floor, idx - self.config.max_window + 1)
+        if lo > idx:
+            return out
+        self.base_count += 1
+        kf = self._select(Window(base=idx, lo=lo, hi=idx, size=idx - lo + 1), reason)
+        if kf is not None:
+            self._selected(kf)
+            out.append(kf)
+        return out
+
+    def _selected(self, kf: Keyframe) -> None:
+        self._last_selected = kf.frame
+        self._last_layout = next((e.layout for e in self._buffer if e.index == kf.frame), None)
+        self.selected_count += 1
+
     # -- selection -----------------------------------------------------------------------------
     def _resolve(self, final: bool) -> list[Keyframe]:
         out = []
@@ -294,9 +320,7 @@ class KeyframeSelector:
             self._pending.popleft()
             kf = self._select(win, reason)
             if kf is not None:
-                self._last_selected = kf.frame
-                self._last_layout = next((e.layout for e in self._buffer if e.index == kf.frame), None)
-                self.selected_count += 1
+                self._selected(kf)
                 out.append(kf)
         return out
 

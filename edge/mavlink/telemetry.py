@@ -132,13 +132,17 @@ class Telemetry(Worker):
                 ns = int(t * 1e9) - min(self._envelope)
         return max(0, ns // 1_000_000) & 0xFFFFFFFF
 
+    def gps_utc_us_at(self, t: float) -> int | None:
+        """UNIX µs at monotonic ``t`` by the autopilot's GPS time (SYSTEM_TIME); None without one."""
+        if self._utc_minus_boot_us is None:
+            return None
+        boot_ms = self.monotonic_to_boot_ms(t)
+        return boot_ms * 1000 + self._utc_minus_boot_us if boot_ms else None
+
     def utc_us_at(self, t: float) -> int:
         """UNIX µs at monotonic ``t``: autopilot SYSTEM_TIME if it has GPS time, else our wall clock."""
-        if self._utc_minus_boot_us is not None:
-            boot_ms = self.monotonic_to_boot_ms(t)
-            if boot_ms:
-                return boot_ms * 1000 + self._utc_minus_boot_us
-        return int((time.time() - (time.monotonic() - t)) * 1e6)
+        gps = self.gps_utc_us_at(t)
+        return gps if gps is not None else int((time.time() - (time.monotonic() - t)) * 1e6)
 
     @property
     def clock_source(self) -> str:
