@@ -408,7 +408,7 @@ async function showDetail(id) {
       ["semantic (text)", num(k.sc_semantic)],
       ["quality", num(k.sc_quality)],
       ["text in frame", k.text_fraction === null ? "–" : `${num(100 * k.text_fraction, 2)} %`],
-      ["blur, brightness", `${num(k.blur, 1)}, ${num(k.brightness, 1)}`],
+      ["blur, brightness (raw)", `${num(k.blur, 1)}, ${k.brightness === null ? "–" : Number(k.brightness).toPrecision(3)}`],
       ["priority", num(k.priority)],
     ]],
     ["Selection", [
