@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from edge.keyframes import (
+    STAGES,
     KeyframeSelector,
     PoseTrigger,
     PoseTriggerConfig,
@@ -107,17 +108,49 @@ def _run_visual(frames, **cfg):
     return out
 
 
-def test_visual_trigger_fires_on_motion_max_frames_and_cuts():
+def test_orb_slam2_rule_needs_tracking_to_drop_the_timer_alone_never_fires():
+    """ORB-SLAM2's NeedNewKeyFrame: (c1a || c1b) && c2. A static, fully tracked view gets no
+    keyframe after the first however long it lasts; a moving camera gets one whenever 10 % of
+    the reference's points are gone."""
     tex = texture(2)
-    static = _run_visual([pan(tex, 0)] * 60, max_frames=25)
-    assert static == [(0, "first"), (25, "max_frames"), (50, "max_frames")]
-    moving = _run_visual([pan(tex, i, speed=4) for i in range(60)], max_frames=None)
+    assert _run_visual([pan(tex, 0)] * 60, max_frames=25) == [(0, "first")]
+    moving = _run_visual([pan(tex, i, speed=4) for i in range(60)], max_frames=25)
     gaps = np.diff([i for i, _ in moving])
     assert all(r in ("first", "tracking") for _, r in moving)
     assert 2 <= gaps.min() and gaps.max() <= 12  # 10 % of the features leave every few frames
-    other = texture(99)
-    cut = _run_visual([pan(tex, 0)] * 10 + [pan(other, 0)] * 10, max_frames=None)
-    assert cut[0] == (0, "first") and cut[1][0] == 10  # the cut itself starts a new reference
+
+
+def test_timer_rule_is_the_fixed_rate_floor_and_keyframes_a_cut_at_once():
+    tex, other = texture(2), texture(99)
+    static = _run_visual([pan(tex, 0)] * 60, max_frames=25, rule="timer")
+    assert static == [(0, "first"), (25, "max_frames"), (50, "max_frames")]
+    cut = _run_visual([pan(tex, 0)] * 10 + [pan(other, 0)] * 10, max_frames=None, rule="timer")
+    assert cut == [(0, "first"), (10, "reinit")]
+
+
+def test_orb_slam2_rule_relocalises_without_a_keyframe_and_waits_max_frames():
+    """Lost tracking (a cut) makes the next frame with enough keypoints the new reference, not a
+    keyframe; with more than max_frames keyframes in the map none follows for max_frames frames."""
+    tex, other = texture(2), texture(99)
+    cut = _run_visual([pan(tex, 0)] * 10 + [pan(other, 0)] * 10, max_frames=25)
+    assert cut == [(0, "first")]  # a static new view: relocalised, nothing lost since
+    frames = [pan(tex, i, speed=4) for i in range(40)] + [pan(other, i, speed=4) for i in range(40)]
+    out = _run_visual(frames, max_frames=3)
+    before = [i for i, _ in out if i < 40]
+    after = [i for i, _ in out if i >= 40]
+    assert len(before) > 3 and after  # more keyframes than max_frames before the cut, and some after
+    assert after[0] >= 40 + 3  # none in the max_frames frames after the relocalisation
+    trig = VisualTrigger(VisualTriggerConfig(max_frames=3))
+    for f in frames[:41]:
+        trig.update(cv2.cvtColor(f, cv2.COLOR_BGR2GRAY))
+    assert trig.since_reloc == 0 and trig.ref_count >= 50  # frame 40 became the reference
+
+
+def test_visual_trigger_config_is_checked():
+    with pytest.raises(ValueError, match="visual rule"):
+        VisualTrigger(VisualTriggerConfig(rule="every-second"))
+    with pytest.raises(ValueError, match="track_level"):
+        VisualTrigger(VisualTriggerConfig(track_level=5))
 
 
 def test_pose_trigger_translation_rotation_and_min_interval():
@@ -236,7 +269,9 @@ def test_streaming_bounds_on_a_moving_camera(red_segmenter):
     assert sel.model_calls == sum(1 for k in out if k.evaluated)
     assert any(k.sc_semantic and k.frame % 37 == 0 for k in out)  # text frames won where they competed
     cost = sel.cost_per_frame_ms()
-    assert cost["total"] == pytest.approx(sum(v for s, v in cost.items() if s != "total"))
+    assert cost["total"] == pytest.approx(sum(cost[s] for s in STAGES))
+    assert cost["base_trigger"] == pytest.approx(cost["resize"] + cost["trigger"])
+    assert cost["selection"] == pytest.approx(cost["total"] - cost["base_trigger"])
 
 
 def test_semantic_modes_need_a_model_and_bad_input_is_rejected():

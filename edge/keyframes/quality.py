@@ -30,7 +30,7 @@ DEFAULT_BRIGHTNESS = "exposure"
 
 def blur_raw(gray112: np.ndarray) -> float:
     lap = cv2.Laplacian(gray112, cv2.CV_32F)
-    return float(np.mean(lap * lap))
+    return cv2.norm(lap, cv2.NORM_L2SQR) / lap.size  # mean(lap²) without numpy's temporaries
 
 
 def brightness_raw(bgr112: np.ndarray, score: str = DEFAULT_BRIGHTNESS) -> float:
@@ -42,7 +42,7 @@ def brightness_raw(bgr112: np.ndarray, score: str = DEFAULT_BRIGHTNESS) -> float
     fixed spread in place of the frame's own, so exposure alone is scored, on eq. 3's scale."""
     lum = cv2.cvtColor(bgr112, cv2.COLOR_BGR2LAB)[:, :, 0]
     if score == "exposure":
-        off = float(np.mean(lum)) - _MID_L
+        off = cv2.mean(lum)[0] - _MID_L
         return 1.0 / (off * off + _REF_SPREAD_L * _REF_SPREAD_L)
     lum = lum.astype(np.float32) - _MID_L
     # +1 keeps a perfectly mid-grey frame finite; it is 1/16000 of the worst case, so ranks do not change.

@@ -1,7 +1,8 @@
 """The streaming keyframe selector: one frame in at a time, selected keyframes out.
 
-Per frame (cheap, always): one downscale to the tracking resolution, the base trigger, and the raw
-quality scores on a 112×112 copy. The frame is kept in a ring of ``max_window`` frames.
+Per frame (cheap, always): exact halvings of the frame down to the tracking resolution, its grey
+copy for the base trigger, and the raw quality scores on a 112×112 copy made from the same
+halvings (one pass over the full frame in all). The frame is kept in a ring of ``max_window`` frames.
 Per base keyframe (the paper's Fig. 2): once the last frame of its candidate window has arrived,
 the frames that show the base keyframe's new content are kept (:meth:`KeyframeSelector._admissible`),
 quality is normalised over them, the top Q = ⌈len/3⌉ frames go through the segmentation
@@ -46,10 +47,15 @@ from edge.keyframes.triggers import TRIGGERS, BaseTrigger, PoseTriggerConfig, Vi
 from edge.keyframes.window import Window, candidate_window, max_after
 from edge.pose import Pose
 
-__all__ = ["MODES", "SelectorConfig", "Keyframe", "KeyframeSelector", "STAGES", "downscale"]
+__all__ = ["MODES", "SelectorConfig", "Keyframe", "KeyframeSelector", "STAGES", "BASE_TRIGGER_STAGES", "downscale",
+           "halvings"]
 
 MODES = ("base", "quality", "semantic", "full")
-STAGES = ("resize", "trigger", "blur", "brightness", "semantic_prep", "semantic_model", "semantic_score", "select")
+# "resize" and "trigger" are the base trigger's own cost (what a V-SLAM front end pays anyway); the
+# rest is what selection adds.
+STAGES = ("resize", "trigger", "quality_copy", "blur", "brightness", "semantic_prep", "semantic_model",
+          "semantic_score", "select")
+BASE_TRIGGER_STAGES = ("resize", "trigger")
 
 
 def downscale(img: np.ndarray, width: int, height: int) -> np.ndarray:
@@ -68,6 +74,19 @@ def downscale(img: np.ndarray, width: int, height: int) -> np.ndarray:
     if (img.shape[1], img.shape[0]) == (width, height):
         return img
     return cv2.resize(img, (width, height), interpolation=cv2.INTER_LINEAR)
+
+
+def halvings(img: np.ndarray, min_width: int) -> list[np.ndarray]:
+    """``img`` and its exact halvings (each a 2×2 average, OpenCV's fast path) while the next one
+    is still at least ``min_width`` wide. The first halving is the one pass over the full frame;
+    a non-integer resize of a colour frame costs as much again (480×253 → 320×169: 0.47 ms against
+    0.46 ms for 960×506 → 480×253, measured here with a warm cache), so scaling to an exact size
+    is left to the small grey and quality copies."""
+    out = [img]
+    while out[-1].shape[1] // 2 >= min_width and out[-1].shape[0] >= 16:
+        last = out[-1]
+        out.append(cv2.resize(last, (last.shape[1] // 2, last.shape[0] // 2), interpolation=cv2.INTER_LINEAR))
+    return out
 
 
 def layout(gray112: np.ndarray) -> np.ndarray:
@@ -249,17 +268,19 @@ class KeyframeSelector:
         h, w = frame_bgr.shape[:2]
         tw = min(cfg.track_width, w)
         th = max(8, int(round(h * tw / w)))
-        half = None
-        if w >= 2 * tw and h >= 2 * th:
-            half = cv2.resize(frame_bgr, (w // 2, h // 2), interpolation=cv2.INTER_LINEAR)
-        small = downscale(frame_bgr if half is None else half, tw, th)
+        levels = halvings(frame_bgr, tw)
+        half = levels[1] if len(levels) > 1 else None
+        small = levels[-1]  # between tw and 2·tw wide
         gray = cv2.cvtColor(small, cv2.COLOR_BGR2GRAY)
-        q112 = downscale(small, *QUALITY_SIZE)
-        g112 = cv2.cvtColor(q112, cv2.COLOR_BGR2GRAY)
-        lay = layout(g112) if cfg.new_content_only else None
+        if gray.shape[1] != tw:
+            gray = cv2.resize(gray, (tw, th), interpolation=cv2.INTER_LINEAR)  # one channel: a third of the work
         s = self._tock("resize", s)
         reason = self.trigger.update(gray, t, pose)
         s = self._tock("trigger", s)
+        q112 = downscale(small, *QUALITY_SIZE)
+        g112 = cv2.cvtColor(q112, cv2.COLOR_BGR2GRAY)
+        lay = layout(g112) if cfg.new_content_only else None
+        s = self._tock("quality_copy", s)
         blur = blur_raw(g112)
         s = self._tock("blur", s)
         bright = brightness_raw(q112, cfg.brightness)
@@ -425,4 +446,6 @@ class KeyframeSelector:
         n = max(1, self.frames)
         d = {k: 1000.0 * v / n for k, v in self.cpu_s.items()}
         d["total"] = sum(d.values())
+        d["base_trigger"] = sum(d[k] for k in BASE_TRIGGER_STAGES)
+        d["selection"] = d["total"] - d["base_trigger"]
         return d

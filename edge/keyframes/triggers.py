@@ -2,19 +2,35 @@
 
 Two kinds, usable alone or together (any one firing makes a base keyframe):
 
-* :class:`VisualTrigger` — ORB-SLAM2's ``Tracking::NeedNewKeyFrame`` rule, with our tracker.
-  ORB keypoints are detected on the reference keyframe and followed frame to frame with pyramidal
-  Lucas–Kanade plus a forward–backward check (ORB-SLAM follows map points by projection and
-  descriptor matching; LK is a far cheaper way to count the same "still tracked" points without a
-  map). A new keyframe when tracked < ``ref_ratio`` × the reference's count and tracked > ``min_tracked``
-  (0.9 and 15, ORB-SLAM2 monocular), or when ``max_frames`` (= fps) frames have passed. When
-  tracking is lost (≤ ``min_tracked``, e.g. a shot cut) the next frame with enough features becomes
-  the new reference and a keyframe, as ORB-SLAM's re-initialisation would do.
+* :class:`VisualTrigger` — ORB-SLAM2's ``Tracking::NeedNewKeyFrame`` rule (``rule="orb-slam2"``,
+  the default), with our tracker. ORB keypoints are detected on the reference keyframe and
+  followed frame to frame with pyramidal Lucas–Kanade plus a forward–backward check (ORB-SLAM
+  follows map points by projection and descriptor matching; LK is a far cheaper way to count the
+  same "still tracked" points without a map). ORB-SLAM2 inserts a keyframe when
+  ``(c1a || c1b || c1c) && c2``: c2 = tracked < ``ref_ratio`` × the reference's count and
+  tracked > ``min_tracked`` (0.9 and 15, monocular); c1a = ``max_frames`` (the camera's fps)
+  frames since the last keyframe; c1b = ``min_frames`` (0) frames and the local mapper idle,
+  which it always is here; c1c holds for stereo/RGB-D only. So the timer never fires on its own:
+  a static, well-tracked view gets no new keyframe. Tracking is lost below ``lost_below`` (30)
+  points, 50 in the ``max_frames`` frames after a relocalisation (ORB-SLAM2's ``Track``); the
+  next frame with enough keypoints becomes the new reference (our relocalisation: a map-less
+  tracker cannot tell a known place from a new one), and no keyframe is inserted in the
+  ``max_frames`` frames after it once there are more than ``max_frames`` keyframes, as in
+  ORB-SLAM2.
+  ``rule="timer"`` is the rule this project used before: a keyframe on c2, *or* every
+  ``max_frames`` frames on its own (a fixed-rate floor: a static view still gets one a second),
+  lost at ≤ ``min_tracked`` points, and the relocalised frame a keyframe at once (``reinit``).
 * :class:`PoseTrigger` — COVINS-G's generic front end with ArduPilot's minimum interval:
   translation > ``t_min`` metres or rotation > ``r_min`` radians since the last keyframe, and at
   least ``min_interval_s`` since it.
 
 :class:`BaseTrigger` combines them and keeps both references on the same keyframe.
+
+Cost: two LK calls a frame (forward, backward) on the reference's surviving points. Most of an
+LK call is fixed (its own image pyramid and derivatives, which OpenCV 5's Python binding will
+not take prebuilt) plus a per-point part, so the points are followed on the tracking image's
+half-size copy (``track_level=1``: its pyramid level 1, where ORB detected them at level 0),
+which halves the fixed part (bench/keyframes.py, docs/keyframes.md "Cost").
 """
 
 from __future__ import annotations
@@ -26,20 +42,36 @@ import numpy as np
 
 from edge.pose import Pose, quat_angle
 
-__all__ = ["TRIGGERS", "VisualTriggerConfig", "PoseTriggerConfig", "VisualTrigger", "PoseTrigger", "BaseTrigger"]
+__all__ = ["TRIGGERS", "VISUAL_RULES", "VisualTriggerConfig", "PoseTriggerConfig", "VisualTrigger", "PoseTrigger",
+           "BaseTrigger"]
+
+TRIGGERS = ("visual", "pose", "both")
+VISUAL_RULES = ("orb-slam2", "timer")
 
 
 @dataclass
 class VisualTriggerConfig:
+    rule: str = "orb-slam2"  # or "timer" (the max_frames rule fires alone; see the module text)
     max_features: int = 200  # ORB keypoints on the reference keyframe (at the tracking resolution)
     ref_ratio: float = 0.9  # ORB-SLAM2 thRefRatio, monocular
-    min_tracked: int = 15  # ORB-SLAM2: a keyframe needs more than 15 tracked points
-    max_frames: int | None = 25  # ORB-SLAM2 mMaxFrames = camera fps; None disables
+    min_tracked: int = 15  # c2: a keyframe needs more than 15 tracked points
+    lost_below: int = 30  # ORB-SLAM2 Track(): fewer inliers than this is lost ("timer": <= min_tracked)
+    max_frames: int | None = 25  # ORB-SLAM2 mMaxFrames = camera fps; None: the selector sets it from fps
+    min_frames: int = 0  # ORB-SLAM2 mMinFrames (c1b)
     min_init_features: int = 50  # a frame needs this many keypoints to become a reference
-    fb_max_error_px: float = 1.0  # forward–backward disagreement that counts as lost
+    fb_max_error_px: float = 1.0  # forward–backward disagreement that counts as lost (tracking-image px)
+    track_level: int = 1  # follow the points on this pyramid level of the tracking image (0 = itself)
+    orb_levels: int = 8  # ORB's scale pyramid, as ORB-SLAM2's (detection runs on references only)
 
-
-TRIGGERS = ("visual", "pose", "both")
+    def validate(self) -> None:
+        if self.rule not in VISUAL_RULES:
+            raise ValueError(f"visual rule must be one of {', '.join(VISUAL_RULES)}, got {self.rule!r}")
+        if not 0 < self.ref_ratio <= 1:
+            raise ValueError(f"ref_ratio must be in (0, 1], got {self.ref_ratio!r}")
+        if self.max_frames is not None and self.max_frames < 1:
+            raise ValueError(f"max_frames must be >= 1, got {self.max_frames!r}")
+        if self.track_level not in (0, 1, 2):
+            raise ValueError(f"track_level must be 0, 1 or 2, got {self.track_level!r}")
 
 
 @dataclass
@@ -59,77 +91,118 @@ class PoseTriggerConfig:
             raise ValueError(f"min_interval_s must be >= 0, got {self.min_interval_s!r}")
 
 
+_LK_CRITERIA = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 10, 0.03)
+
+
 class VisualTrigger:
     """Counts reference-keyframe features still tracked; says when a new keyframe is due."""
 
     def __init__(self, config: VisualTriggerConfig | None = None):
         self.config = config or VisualTriggerConfig()
-        self._orb = cv2.ORB_create(nfeatures=self.config.max_features, fastThreshold=12)
-        self._prev: np.ndarray | None = None
-        self._pts: np.ndarray | None = None  # (N, 1, 2) float32 positions of surviving points
+        self.config.validate()
+        self._orb = cv2.ORB_create(nfeatures=self.config.max_features, fastThreshold=12, nlevels=self.config.orb_levels)
+        self._scale = 2.0 ** self.config.track_level
+        self._prev: np.ndarray | None = None  # the previous frame at the tracking level
+        self._pts: np.ndarray | None = None  # (N, 1, 2) float32 positions of surviving points (tracking level)
         self.ref_count = 0
         self.tracked = 0
-        self.frames_since = 0
+        self.frames_since = 0  # frames since the last keyframe
+        self.since_reloc: int | None = None  # frames since the last relocalisation (None: none yet)
+        self.keyframes = 0
         self.lost = True
+
+    def _level(self, gray: np.ndarray) -> np.ndarray:
+        for _ in range(self.config.track_level):
+            gray = cv2.resize(gray, (max(1, gray.shape[1] // 2), max(1, gray.shape[0] // 2)),
+                              interpolation=cv2.INTER_LINEAR)
+        return gray
 
     def _detect(self, gray: np.ndarray) -> np.ndarray:
         kps = self._orb.detect(gray, None)
         if not kps:
             return np.zeros((0, 1, 2), np.float32)
-        return np.array([k.pt for k in kps], dtype=np.float32).reshape(-1, 1, 2)
+        return (np.array([k.pt for k in kps], dtype=np.float32) / self._scale).reshape(-1, 1, 2)
 
-    def reset_reference(self, gray: np.ndarray, pts: np.ndarray | None = None) -> None:
+    def reset_reference(self, gray: np.ndarray, pts: np.ndarray | None = None, level: np.ndarray | None = None) -> None:
+        """Make ``gray`` (tracking resolution) the reference keyframe."""
         self._pts = self._detect(gray) if pts is None else pts
         self.ref_count = len(self._pts)
         self.tracked = self.ref_count
         self.frames_since = 0
         self.lost = self.ref_count < self.config.min_init_features
-        self._prev = gray
+        self._prev = self._level(gray) if level is None else level
 
-    def _track(self, gray: np.ndarray) -> None:
+    def _track(self, level: np.ndarray) -> None:
         if self._prev is None or self._pts is None or len(self._pts) == 0:
             self.tracked = 0
-            self._prev = gray
+            self._prev = level
             return
-        lk = dict(winSize=(11, 11), maxLevel=2, criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 10, 0.03))
-        nxt, st, _ = cv2.calcOpticalFlowPyrLK(self._prev, gray, self._pts, None, **lk)
-        back, st2, _ = cv2.calcOpticalFlowPyrLK(gray, self._prev, nxt, None, **lk)
-        fb = np.linalg.norm((back - self._pts).reshape(-1, 2), axis=1)
-        h, w = gray.shape
+        win = 11 if self.config.track_level == 0 else 9
+        lk = dict(winSize=(win, win), maxLevel=max(0, 2 - self.config.track_level), criteria=_LK_CRITERIA)
+        nxt, st, _ = cv2.calcOpticalFlowPyrLK(self._prev, level, self._pts, None, **lk)
+        back, st2, _ = cv2.calcOpticalFlowPyrLK(level, self._prev, nxt, None, **lk)
+        fb = np.linalg.norm((back - self._pts).reshape(-1, 2), axis=1) * self._scale
+        h, w = level.shape
         p = nxt.reshape(-1, 2)
         inside = (p[:, 0] >= 0) & (p[:, 0] < w) & (p[:, 1] >= 0) & (p[:, 1] < h)
         ok = (st.ravel() == 1) & (st2.ravel() == 1) & (fb < self.config.fb_max_error_px) & inside
         self._pts = nxt[ok]
         self.tracked = int(ok.sum())
-        self._prev = gray
+        self._prev = level
 
     def update(self, gray: np.ndarray) -> str | None:
         """Feed the next frame (grey, tracking resolution); the reason a keyframe is due, or None."""
+        reason = self._update(gray)
+        if reason is not None:
+            self.keyframes += 1
+        return reason
+
+    def _update(self, gray: np.ndarray) -> str | None:
         cfg = self.config
+        timer = cfg.rule == "timer"
         if self._prev is None:
             self.reset_reference(gray)
             return None if self.lost else "first"
         self.frames_since += 1
+        if self.since_reloc is not None:
+            self.since_reloc += 1
         if self.lost:
-            pts = self._detect(gray)
-            if len(pts) >= cfg.min_init_features:
-                self.reset_reference(gray, pts)
+            return self._relocalise(gray, timer)
+        level = self._level(gray)
+        self._track(level)
+        max_frames = cfg.max_frames  # None: no timer and no wait
+        after_reloc = max_frames is not None and self.since_reloc is not None and self.since_reloc < max_frames
+        lost_below = cfg.min_tracked + 1 if timer else (50 if after_reloc else cfg.lost_below)
+        if self.tracked < lost_below:
+            # Lost (a cut, a blur burst, a blank wall): relocalise on this frame if it can be.
+            return self._relocalise(gray, timer)
+        c2 = cfg.min_tracked < self.tracked < cfg.ref_ratio * self.ref_count
+        if timer:
+            if c2:
+                return "tracking"
+            return "max_frames" if max_frames is not None and self.frames_since >= max_frames else None
+        if after_reloc and self.keyframes > max_frames:
+            return None  # ORB-SLAM2: no keyframe in the mMaxFrames frames after a relocalisation
+        c1a = max_frames is not None and self.frames_since >= max_frames
+        c1b = self.frames_since >= cfg.min_frames  # and the local mapper idle, which it always is here
+        return "tracking" if c2 and (c1a or c1b) else None
+
+    def _relocalise(self, gray: np.ndarray, timer: bool) -> str | None:
+        pts = self._detect(gray)
+        if len(pts) >= self.config.min_init_features:
+            frames_since = self.frames_since
+            self.reset_reference(gray, pts)
+            if timer:
                 return "reinit"
-            self._prev = gray
+            if self.keyframes == 0:
+                return "first"  # the first frame with enough keypoints starts the map
+            # A relocalised frame is a reference, not a keyframe; the count since the last
+            # keyframe goes on.
+            self.frames_since = frames_since
+            self.since_reloc = 0
             return None
-        self._track(gray)
-        if self.tracked <= cfg.min_tracked:
-            # Lost (a cut, a blur burst, a blank wall). Re-initialise on this frame if it can be.
-            pts = self._detect(gray)
-            if len(pts) >= cfg.min_init_features:
-                self.reset_reference(gray, pts)
-                return "reinit"
-            self.lost = True
-            return None
-        if self.tracked < cfg.ref_ratio * self.ref_count:
-            return "tracking"
-        if cfg.max_frames is not None and self.frames_since >= cfg.max_frames:
-            return "max_frames"
+        self.lost = True
+        self._prev = self._level(gray)
         return None
 
 
