@@ -15,11 +15,15 @@ import binascii
 import json
 import logging
 import math
+import re
 import sqlite3
 import threading
 import time
 from collections import OrderedDict
 from typing import Any
+from urllib.parse import urlsplit
+
+from edge.outbox.envelope import NAME_PATTERN
 
 from .store import GroundStore
 
@@ -31,6 +35,8 @@ ORDERS = {"captured": "created", "received": "received"}  # ?order= -> the index
 MAX_LIMIT = 1000
 MAX_TRACK = 20000
 _PNG = b"\x89PNG\r\n\x1a\n"
+_NAME = re.compile(NAME_PATTERN)
+FILE_URL_SCHEME = "mininet-edge"  # CAMERA_IMAGE_CAPTURED.file_url mininet-edge://<vehicle>/<id> (docs/daemon.md)
 _SUMMARY_CACHE = 20000  # stored keyframes never change, so their parsed summaries are kept (LRU)
 
 # What each refusal status means for a drone's link (ground.http, ground.store).
@@ -235,6 +241,27 @@ class GroundAPI:
                                "alt": p.get("relative_alt", p.get("alt")), "ned": p.get("ned"),
                                "score": s["sc_semantic"] if s["sc_semantic"] is not None else s["sc_quality"]})
         return {"vehicle": vehicle, "points": points, "keyframes": len(rows)}
+
+    def resolve(self, file_url: str) -> tuple[str, str] | None:
+        """(vehicle, id) of a stored keyframe that a CAMERA_IMAGE_CAPTURED ``file_url`` names:
+        ``mininet-edge://<vehicle>/<id>``, the receiver's item URL ``.../<vehicle>/<id>.jpg``, or
+        ``outbox:<id>``. None when it names nothing stored here."""
+        u = urlsplit(file_url.strip())
+        vehicle, item_id = None, None
+        if u.scheme == FILE_URL_SCHEME:
+            vehicle, item_id = u.netloc, u.path.strip("/")
+        elif u.scheme == "outbox":
+            item_id = u.path
+        elif u.scheme in ("http", "https") and u.path.endswith(".jpg"):
+            parts = u.path[: -len(".jpg")].split("/")
+            if len(parts) >= 2:
+                vehicle, item_id = parts[-2], parts[-1]
+        if not item_id or not _NAME.match(item_id) or (vehicle is not None and not _NAME.match(vehicle)):
+            return None
+        rows = self._query("SELECT vehicle FROM keyframes WHERE id=?", (item_id,))
+        if not rows or (vehicle is not None and rows[0][0] != vehicle):
+            return None
+        return rows[0][0], item_id
 
     def _header(self, vehicle: str, item_id: str) -> dict | None:
         # The path comes from the index's own row (checked on the way in), never from the request alone.

@@ -106,12 +106,15 @@ class Viewer:
             body, ctype = self._static[path[len(VIEWER_PATH):]]
             self._send(h, 200, body, ctype)  # the page and its code hold no data: no login needed
             return True
-        if not (path == "/v1/me" or path == "/v1/vehicles" or path.startswith("/v1/vehicles/")):
+        item_url = self._item_url(h, path)
+        if not (path in ("/v1/me", "/v1/vehicles", "/v1/resolve") or path.startswith("/v1/vehicles/") or item_url):
             return False
         who = self._who(h)
         if who is None:
             self._refuse_auth(h, "log in: Authorization: Bearer TOKEN, or POST the token to /v1/session")
             return True
+        if item_url:  # the receiver's item URL, which the daemon's CAMERA_IMAGE_CAPTURED.file_url names
+            path = f"/v1/vehicles/{item_url[0]}/keyframes/{item_url[1]}/image"
         try:
             self._api_get(h, who, path, parse_qs(url.query))
         except _BadRequest as e:
@@ -124,6 +127,12 @@ class Viewer:
             return self._json(h, 200, {**who.to_dict(), "open": self.auth.open})
         if path == "/v1/vehicles":
             return self._json(h, 200, api.vehicles(who.vehicles))
+        if path == "/v1/resolve":
+            found = api.resolve((q.get("file_url") or [""])[-1])
+            if found is None or not who.may_see(found[0]):
+                return self._json(h, 404, {"error": "that file_url names no keyframe stored here"})
+            base = f"/v1/vehicles/{found[0]}/keyframes/{found[1]}"
+            return self._json(h, 200, {"vehicle": found[0], "id": found[1], "url": base, "image_url": f"{base}/image"})
         m = _ROUTE.match(path)
         if m is not None and not all(_NAME.match(g) for g in (m["v"], m["id"]) if g is not None):
             m = None
@@ -161,6 +170,17 @@ class Viewer:
         if png is None:
             return self._json(h, 404, {"error": f"keyframe {item_id} came without a text mask"})
         self._send(h, 200, png, "image/png", cache="private, max-age=86400")
+
+    @staticmethod
+    def _item_url(h, path: str) -> tuple[str, str] | None:
+        """(vehicle, id) when ``path`` is ``<receiver path>/<vehicle>/<id>.jpg``."""
+        prefix = h.server.path.rstrip("/") + "/"
+        if not (path.startswith(prefix) and path.endswith(".jpg")):
+            return None
+        parts = path[len(prefix): -len(".jpg")].split("/")
+        if len(parts) != 2 or not all(_NAME.match(x) for x in parts):
+            return None
+        return parts[0], parts[1]
 
     # -- POST (log in, log out) ---------------------------------------------------------------
 

@@ -93,6 +93,16 @@ def test_one_keyframe_its_image_words_and_mask(store):
     assert api.keyframe("uav1", "nope") is None
 
 
+def test_a_ground_stations_file_url_names_a_keyframe(store):
+    api = GroundAPI(store)
+    store.store(_envelope("k1"), "http")
+    for url in ("mininet-edge://uav1/k1", "http://ground:8080/v1/keyframes/uav1/k1.jpg", "outbox:k1"):
+        assert api.resolve(url) == ("uav1", "k1"), url
+    for url in ("mininet-edge://uav2/k1", "mininet-edge://uav1/nope", "mininet-edge://uav1/../k1", "ftp://x/uav1/k1.jpg",
+                "http://ground/v1/keyframes/uav1/k1.png", "", "outbox:"):
+        assert api.resolve(url) is None, url
+
+
 def test_what_a_drone_sent_is_type_checked(store):
     api = GroundAPI(store)
     store.store(_envelope("k1", frame="42", sc_quality=True, sc_semantic=[1], base_reason={"x": 1},
@@ -227,6 +237,13 @@ def test_the_routes_keep_each_vehicle_to_itself(served):
     code, img, h = _req(served, "GET", "/v1/vehicles/uav2/keyframes/uav2-k1/image", VIEWERS["ops"])
     assert code == 200 and img[:2] == b"\xff\xd8" and h["content-type"] == "image/jpeg" and h["x-content-type-options"] == "nosniff"
     assert _req(served, "GET", "/v1/vehicles/uav1/keyframes/uav1-k1/mask", VIEWERS["ops"])[0] == 404
+    # The receiver's item URL (the daemon's file_url with an HTTP uplink) is the image, under the same rules.
+    assert _req(served, "GET", "/v1/keyframes/uav2/uav2-k1.jpg", VIEWERS["ops"])[1] == img
+    assert _req(served, "GET", "/v1/keyframes/uav2/uav2-k1.jpg", TOKENS["uav1"])[0] == 404
+    assert _req(served, "GET", "/v1/keyframes/uav2/uav2-k1.jpg")[0] == 401
+    code, body, _ = _req(served, "GET", "/v1/resolve?file_url=mininet-edge://uav2/uav2-k1", VIEWERS["ops"])
+    assert code == 200 and json.loads(body)["image_url"] == "/v1/vehicles/uav2/keyframes/uav2-k1/image"
+    assert _req(served, "GET", "/v1/resolve?file_url=mininet-edge://uav2/uav2-k1", TOKENS["uav1"])[0] == 404
     # The page needs no login (it holds no data); the data does.
     code, page, h = _req(served, "GET", "/viewer/")
     assert code == 200 and b"viewer.js" in page and "script-src 'self'" in h["content-security-policy"]

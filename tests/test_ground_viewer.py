@@ -152,6 +152,12 @@ def test_keyframes_appear_live_and_a_click_shows_the_detail(chain):
     tab.eval("window.scrollTo(0, 0)")
     shot = tab.screenshot(ARTIFACTS / "ground-viewer.png")
     assert shot.stat().st_size > 20_000
+    # A ground station's CAMERA_IMAGE_CAPTURED.file_url opens its keyframe (docs/daemon.md).
+    from urllib.parse import quote
+
+    tab.goto(chain["base"] + "/viewer/?open=" + quote(f"mininet-edge://demo/{k['id']}", safe=""))
+    tab.wait(f"document.getElementById('detail-title').textContent === {json.dumps('demo / ' + k['id'])}", 15,
+             "the keyframe a file_url names")
     # Nothing came from outside the host, and nothing failed or broke the page's CSP.
     assert all(u.startswith(chain["base"] + "/") or u.startswith("about:") for u in tab.requests), tab.requests
     assert tab.errors == []

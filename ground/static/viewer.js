@@ -72,6 +72,7 @@ function showLogin(message) {
   $("app").hidden = true;
   $("detail").hidden = true;
   $("logout").hidden = true;
+  $("open-form").hidden = true;
   $("vehicles").replaceChildren();
   $("whoami").textContent = "";
   $("login").hidden = false;
@@ -110,9 +111,24 @@ async function start() {
   $("login").hidden = true;
   $("app").hidden = false;
   $("logout").hidden = state.me.open;
+  $("open-form").hidden = false;
   $("whoami").textContent = state.me.open ? "open ground (no authentication)"
     : `${state.me.kind} ${state.me.name}` + (state.me.vehicles ? "" : " · all vehicles");
-  poll();
+  await poll();
+  // ?open=FILE_URL: a link from a ground station's CAMERA_IMAGE_CAPTURED opens that keyframe.
+  const wanted = new URLSearchParams(location.search).get("open");
+  if (wanted) { openFileUrl(wanted); }
+}
+
+async function openFileUrl(fileUrl) {
+  try {
+    const r = await api(`/v1/resolve?file_url=${encodeURIComponent(fileUrl)}`);
+    selectVehicle(r.vehicle, true);
+    await showDetail(r.id);
+  } catch (e) {
+    if (e instanceof AuthError) { showLogin(); return; }
+    setStatus(`${fileUrl}: ${e.message}`, true);
+  }
 }
 
 // -- polling --------------------------------------------------------------------------------------
@@ -455,6 +471,10 @@ document.addEventListener("DOMContentLoaded", () => {
     const v = state.vehicle;
     state.vehicle = null;
     selectVehicle(v, true);
+  });
+  $("open-form").addEventListener("submit", (ev) => {
+    ev.preventDefault();
+    if ($("open-url").value.trim()) { openFileUrl($("open-url").value.trim()); }
   });
   $("more").addEventListener("click", () => { loadOlder().catch((e) => setStatus(e.message, true)); });
   $("close").addEventListener("click", closeDetail);
