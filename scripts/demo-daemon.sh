@@ -1,10 +1,12 @@
 #!/usr/bin/env bash
 # The daemon's main job on built-in samples, no hardware: edge-daemon runs on the sample video
 # (edge/samples/text_sign.mp4) as its camera while the sample flight log (a real ArduCopter
-# flight, edge/samples/flight_slice.tlog) is replayed as the autopilot over UDP loopback; it
-# shows the keyframes it selected (table + demo-out/daemon/keyframes/*.jpg) with their poses.
+# flight, edge/samples/flight_slice.tlog) is replayed as the autopilot over UDP loopback; its
+# uplink sends each keyframe to an edge-ground started beside it. It shows the keyframes that
+# reached the ground (table + demo-out/daemon/run/keyframes/*.jpg) with their poses, and the URL
+# of the ground's viewer (docs/ground.md).
 #
-#   scripts/demo-daemon.sh [--seconds N]        (MODEL=path/to/model.onnx to choose the model)
+#   scripts/demo-daemon.sh [--seconds N] [--no-serve]   (MODEL=path/to/model.onnx to choose the model)
 #
 # Model: $MODEL if set; else the shipped text model (models/mininet-text/*.pt), or failing that the
 # briefly trained models/dev/mininet-text-quick.pt, exported with edge-export as the selection
