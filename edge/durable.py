@@ -13,11 +13,15 @@ import os
 import sqlite3
 from pathlib import Path
 
-__all__ = ["write_atomic", "fsync_dir", "unlink_quiet", "is_disk_full", "TMP_SUFFIX"]
+__all__ = ["write_atomic", "fsync_dir", "unlink_quiet", "is_disk_full", "free_bytes", "TMP_SUFFIX"]
 
 TMP_SUFFIX = ".tmp"
 _DISK_FULL_ERRNOS = {errno.ENOSPC, errno.EDQUOT}
 _SQLITE_FULL = 13  # SQLITE_FULL
+_SQLITE_IOERR = 10  # SQLITE_IOERR (its extended codes share the low byte)
+# Below this much free space an I/O error is taken for a full disk: SQLite reports a -shm or -wal
+# it could not extend as "disk I/O error", not as SQLITE_FULL.
+_NEARLY_FULL_BYTES = 256 << 10
 
 
 def fsync_dir(path: str | os.PathLike) -> None:
@@ -66,10 +70,27 @@ def write_atomic(path: str | os.PathLike, data: bytes | str, *, mode: int = 0o66
     fsync_dir(path.parent)
 
 
-def is_disk_full(e: BaseException) -> bool:
-    """True for the errors a full disk (or quota) raises: OSError ENOSPC/EDQUOT, SQLITE_FULL."""
+def free_bytes(path: str | os.PathLike) -> int:
+    """Bytes an unprivileged writer may still use on ``path``'s filesystem."""
+    st = os.statvfs(path)
+    return st.f_bavail * st.f_frsize
+
+
+def is_disk_full(e: BaseException, where: str | os.PathLike | None = None) -> bool:
+    """True for the errors a full disk (or quota) raises: OSError ENOSPC/EDQUOT, SQLITE_FULL; and,
+    given ``where`` (a path on the filesystem written to), an I/O error while it is (nearly) full."""
     if isinstance(e, OSError) and e.errno in _DISK_FULL_ERRNOS:
         return True
     if isinstance(e, sqlite3.Error):
-        return getattr(e, "sqlite_errorcode", None) == _SQLITE_FULL or "full" in str(e).lower()
+        code = getattr(e, "sqlite_errorcode", None)
+        if code == _SQLITE_FULL or "full" in str(e).lower():
+            return True
+        io_error = code is not None and code & 0xFF == _SQLITE_IOERR or "i/o error" in str(e).lower()
+    else:
+        io_error = isinstance(e, OSError) and e.errno == errno.EIO
+    if io_error and where is not None:
+        try:
+            return free_bytes(where) < _NEARLY_FULL_BYTES
+        except OSError:
+            return False
     return False

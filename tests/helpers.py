@@ -11,6 +11,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import getpass
 import hashlib
 import json
@@ -187,6 +188,44 @@ def free_udp_port() -> int:
     port = s.getsockname()[1]
     s.close()
     return port
+
+
+# -- disks: a size-capped filesystem to fill ---------------------------------------------------
+
+@contextlib.contextmanager
+def small_tmpfs(tmp_path: Path, size: str = "4m"):
+    """A tmpfs of ``size`` mounted under ``tmp_path`` (needs root / CAP_SYS_ADMIN, else the test skips)."""
+    mnt = tmp_path / "mnt"
+    mnt.mkdir()
+    r = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size},mode=0700", "tmpfs", str(mnt)],
+                       capture_output=True, text=True)
+    if r.returncode != 0:
+        pytest.skip(f"cannot mount a size-capped tmpfs here (needs root / CAP_SYS_ADMIN): {r.stderr.strip()}")
+    try:
+        yield mnt
+    finally:
+        subprocess.run(["umount", "-l", str(mnt)], check=False)
+
+
+def fill_disk(path: Path) -> None:
+    """Another writer takes every free byte (as a full SD card would have it)."""
+    import errno
+
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    try:
+        chunk = b"\0" * 65536
+        while True:
+            try:
+                if os.write(fd, chunk) < len(chunk):
+                    chunk = b"\0" * 512  # the last few blocks
+            except OSError as e:
+                assert e.errno == errno.ENOSPC
+                if len(chunk) == 512:
+                    break
+                chunk = b"\0" * 512
+    finally:
+        os.close(fd)
+    os.sync()
 
 
 # -- security: a CA, secret files, a broker with TLS and an ACL --------------------------------

@@ -1,4 +1,8 @@
-"""Crash consistency: kill -9 the writer at random points, 50 times, on one outbox."""
+"""Crash consistency: kill -9 the writer at random points, 50 times, on one outbox.
+
+No enqueue that returned is lost, no acked item comes back, no partial file is ever visible, and
+no complete item file is thrown away by the recovery pass (docs/reliability.md).
+"""
 
 from __future__ import annotations
 
@@ -59,9 +63,10 @@ def test_kill9_never_loses_an_acknowledged_item_or_shows_a_partial_file(tmp_path
         names = os.listdir(items_dir)
         tmp_seen += any(n.endswith(".tmp") for n in names)
         # Before any recovery: every visible item file is complete (the rename is atomic).
+        visible = set()
         for n in names:
             if n.endswith(".mnkf"):
-                env_mod.decode((items_dir / n).read_bytes())
+                visible.add(env_mod.decode((items_dir / n).read_bytes()).id)
 
         with Outbox(OutboxConfig(root=str(root), max_items=40, max_bytes=64 << 20, min_free_bytes=0)) as box:
             assert box.owner
@@ -70,14 +75,21 @@ def test_kill9_never_loses_an_acknowledged_item_or_shows_a_partial_file(tmp_path
             # A kill after a commit but before the call returned may have removed an item (an enqueue
             # evicts at most one at 40 items; an ack removes one) without the writer reporting it; the
             # counters, committed in the same transaction, say exactly how many such there are.
+            # Files of writes the kill cut short are indexed again, and the caps may then evict one.
             c = box.stats().counters
+            at_start = box.recovered.get("evicted", 0)
             removed_now = c["evicted"] + c["acked"]
-            unreported = removed_now - removed_seen - reported
+            unreported = removed_now - removed_seen - reported - at_start
             removed_seen = removed_now
             assert not done & set(stored), f"cycle {cycle}: an acked item came back"
             missing = set(expected) - set(stored)
-            assert 0 <= unreported <= 1 and len(missing) <= unreported, (
+            assert 0 <= unreported <= 1 and len(missing) <= unreported + at_start, (
                 f"cycle {cycle}: acknowledged items lost: {sorted(missing)[:5]} ({unreported} unreported evictions)")
+            # No finished write is thrown away (even one whose enqueue the kill cut short): every
+            # complete item file is still there unless an ack or the eviction policy removed it.
+            thrown_away = visible - set(stored) - done
+            assert len(thrown_away) <= unreported + at_start, (
+                f"cycle {cycle}: complete item files deleted by recovery: {sorted(thrown_away)[:5]}")
             for m in missing:
                 del expected[m]
             for item_id, sha in expected.items():

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import errno
 import os
 import subprocess
 
@@ -11,35 +10,17 @@ import pytest
 from edge.outbox import Outbox, OutboxConfig, OutboxDiskFull
 from edge.outbox import envelope as env_mod
 
+from helpers import fill_disk, small_tmpfs
+
 
 @pytest.fixture
 def small_fs(tmp_path):
-    mnt = tmp_path / "mnt"
-    mnt.mkdir()
-    r = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=4m,mode=0700", "tmpfs", str(mnt)],
-                       capture_output=True, text=True)
-    if r.returncode != 0:
-        pytest.skip(f"cannot mount a size-capped tmpfs here (needs root / CAP_SYS_ADMIN): {r.stderr.strip()}")
-    try:
+    with small_tmpfs(tmp_path, "4m") as mnt:
         yield mnt
-    finally:
-        subprocess.run(["umount", "-l", str(mnt)], check=False)
 
 
 def payload(n: int, tag: int) -> bytes:
     return b"\xff\xd8" + os.urandom(n - 2 - 1) + bytes([tag % 256])
-
-
-def fill_disk(path) -> None:
-    """Another writer takes every free byte (as a full SD card would have it)."""
-    with open(path, "wb") as f:
-        try:
-            while True:
-                f.write(b"\0" * 65536)
-                f.flush()
-        except OSError as e:
-            assert e.errno == errno.ENOSPC
-    os.sync()
 
 
 def intact(box: Outbox) -> None:

@@ -164,22 +164,28 @@ def test_ack_and_failure_bookkeeping(tmp_path):
         assert box.stats().counters["acked"] == 1
 
 
-def test_recovery_removes_orphans_tmp_and_rows_without_files(tmp_path):
+def test_recovery_reindexes_valid_orphans_quarantines_garbage_drops_rows_without_files(tmp_path):
     c = cfg(tmp_path)
     with Outbox(c) as box:
         keep = box.enqueue(fake_jpeg(100), priority=1).id
         gone = box.enqueue(fake_jpeg(100), priority=1).id
         items = box.items_dir
-    (items / ".half.mnkf.tmp").write_bytes(b"\xff\xd8partial")
-    (items / "0123orphan.mnkf").write_bytes(b"written but never committed")
+    # A finished write whose commit never happened: a valid envelope, so it is indexed, not deleted.
+    orphan = env_mod.encode(env_mod.Envelope(id="0123orphan", vehicle="uav1", created=time.time(), priority=2.0,
+                                             payload=fake_jpeg(50)))
+    (items / "0123orphan.mnkf").write_bytes(orphan)
+    (items / ".half.mnkf.999999999.tmp").write_bytes(b"\xff\xd8partial")
+    (items / "0456garbage.mnkf").write_bytes(b"written by something else")
     os.unlink(items / f"{gone}.mnkf")  # deleted by hand
     with Outbox(c) as box:
         assert box.recovered["tmp_removed"] == 1
-        assert box.recovered["orphans_removed"] == 1
+        assert box.recovered["reindexed"] == 1 and box.recovered["quarantined"] == 1
         assert box.recovered["rows_without_file"] == 1
-        assert [i.id for i in box.list()] == [keep]
-        assert sorted(os.listdir(items)) == [f"{keep}.mnkf"]
-        assert box.stats().counters["lost_missing_file"] == 1
+        assert [i.id for i in box.list()] == ["0123orphan", keep]
+        assert sorted(os.listdir(items)) == sorted([f"{keep}.mnkf", "0123orphan.mnkf"])
+        assert [n.split(".")[0] for n in os.listdir(tmp_path / "box" / "quarantine")] == ["0456garbage"]
+        counters = box.stats().counters
+        assert counters["lost_missing_file"] == 1 and counters["reindexed"] == 1 and counters["quarantined"] == 1
         assert box.integrity_check() == "ok"
 
 
@@ -232,7 +238,7 @@ def test_lost_index_is_rebuilt_not_treated_as_orphans(tmp_path):
         if n.startswith("outbox.db"):
             os.unlink(tmp_path / "box" / n)
     with Outbox(c) as box:
-        assert box.recovered["rebuilt"] == 3 and {i.id for i in box.list()} == ids
+        assert box.recovered["reindexed"] == 3 and {i.id for i in box.list()} == ids
 
 
 def test_garbage_item_file_goes_to_quarantine_on_rebuild(tmp_path):

@@ -1,4 +1,9 @@
-"""edge-queue: look at and manage the outbox by hand (ls | stats | drain | purge | recover)."""
+"""edge-queue: look at and manage the outbox by hand (ls | stats | drain | purge | recover).
+
+``ls`` and ``stats`` only read (no lock, no recovery pass, nothing created; a disagreement between
+files and index is reported, not fixed). Exit codes: 0 ok, 1 drain timed out, 2 bad input or an
+outbox error, 3 corrupt index (run ``recover``), 4 disk full (free space; the data is intact).
+"""
 
 from __future__ import annotations
 
@@ -8,11 +13,12 @@ import logging
 import sys
 import time
 from dataclasses import asdict
+from pathlib import Path
 from typing import Any
 
 from ..tomlfile import read_toml
 from .queue import Outbox
-from .records import OutboxConfig, OutboxCorrupt, OutboxError
+from .records import OutboxConfig, OutboxCorrupt, OutboxDiskFull, OutboxError
 from .transports import TRANSPORTS, make_transport
 from .uplink import Uplink, UplinkConfig
 
@@ -140,28 +146,44 @@ def main(argv: list[str] | None = None) -> int:
     s.add_argument("--all", action="store_true")
     s.add_argument("--id", nargs="+")
     s.add_argument("--below", type=float, metavar="PRIORITY")
-    sub.add_parser("recover", help="rebuild a corrupt index from the item files (the old index is kept aside)")
+    sub.add_parser("recover", help="rebuild a corrupt index from the item files (the old index is kept aside;"
+                                   " refused while the daemon runs)")
     a = p.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="edge-queue: %(message)s")
     try:
         conf = _load_config(a.config)
         cfg = _outbox_config(a, conf)
+        if not Path(cfg.root, "items").is_dir():
+            # Every command works on an outbox that exists: a mistyped --root must not create one.
+            raise OutboxError(f"outbox: no outbox at {cfg.root} (no items/ directory); check --root or"
+                              " outbox.root in --config")
         if a.cmd == "recover":
             box, kept = Outbox.rebuild(cfg)
             with box:
                 s = box.stats()
-                print(f"edge-queue: old index moved to {kept}; rebuilt index holds {s.items} item(s)"
+                where = f"old index kept as {kept}" if kept else "there was no old index"
+                print(f"edge-queue: {where}; rebuilt index holds {s.items} item(s)"
                       f" ({s.bytes} bytes); recovery: {box.recovered}")
             return 0
+        if a.cmd in ("ls", "stats"):  # read-only: nothing is created, locked or changed
+            with Outbox(cfg, readonly=True) as box:
+                rc = {"ls": cmd_ls, "stats": cmd_stats}[a.cmd](box, a, conf)
+                pending = box.scan()
+                if pending.line():
+                    print(f"edge-queue: note: files and index disagree: {pending.line()}; the daemon reconciles"
+                          f" them when it starts (or run: edge-queue --root {cfg.root} recover)", file=sys.stderr)
+                return rc
         with Outbox(cfg) as box:
-            return {"ls": cmd_ls, "stats": cmd_stats, "drain": cmd_drain, "purge": cmd_purge}[a.cmd](box, a, conf)
+            return {"drain": cmd_drain, "purge": cmd_purge}[a.cmd](box, a, conf)
     except OutboxCorrupt as e:
         print(f"edge-queue: error: {e}", file=sys.stderr)
         return 3
+    except OutboxDiskFull as e:
+        print(f"edge-queue: error: {e}", file=sys.stderr)
+        return 4
     except (OutboxError, ValueError) as e:
         print(f"edge-queue: error: {e}", file=sys.stderr)
         return 2
-
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -13,7 +13,7 @@ import logging
 import os
 import sqlite3
 
-from ..durable import is_disk_full, write_atomic
+from ..durable import free_bytes, is_disk_full, write_atomic
 from .records import OutboxDiskFull, OutboxError
 
 __all__ = ["Eviction"]
@@ -65,9 +65,9 @@ class Eviction:
                     db.execute("ROLLBACK")
                 if isinstance(e, sqlite3.Error):
                     # On a full disk even a DELETE needs journal space: spend the reserve and retry once.
-                    if attempt == 1 and is_disk_full(e) and self._release_reserve():
+                    if attempt == 1 and is_disk_full(e, self.root) and self._release_reserve():
                         continue
-                    if is_disk_full(e):
+                    if is_disk_full(e, self.root):
                         raise OutboxDiskFull(f"outbox: disk full: cannot even evict from {self.db_path};"
                                              f" free space on {self.root}'s filesystem") from None
                     raise OutboxError(f"outbox: index error evicting for {reason}: {e}") from None
@@ -94,5 +94,4 @@ class Eviction:
             return False
 
     def _free_bytes(self) -> int:
-        st = os.statvfs(self.items_dir)
-        return st.f_bavail * st.f_frsize
+        return free_bytes(self.items_dir)

@@ -19,7 +19,6 @@ errors (``records``). This module is the queue itself: enqueue, and the uplink's
 
 from __future__ import annotations
 
-import fcntl
 import json
 import logging
 import math
@@ -35,9 +34,9 @@ from ..durable import is_disk_full, unlink_quiet, write_atomic
 from . import envelope as env_mod
 from .eviction import Eviction
 from .imaging import encode_jpeg
-from .index import COUNTERS, ITEM_SUFFIX, Index
+from .index import COUNTERS, ITEM_SUFFIX, ForeignIndex, Index
 from .records import Enqueued, OutboxConfig, OutboxDiskFull, OutboxError, OutboxStats, StoredItem
-from .recovery import Recovery
+from .recovery import Recovery, lock_outbox, rebuild_index
 
 __all__ = ["Outbox"]
 
@@ -47,7 +46,12 @@ log = logging.getLogger(__name__)
 class Outbox(Index, Recovery, Eviction):
     """Durable keyframe store. Thread-safe; one process owns it (flock) and runs the recovery pass."""
 
-    def __init__(self, config: OutboxConfig | None = None, *, root: str | os.PathLike | None = None, **overrides: Any):
+    def __init__(self, config: OutboxConfig | None = None, *, root: str | os.PathLike | None = None,
+                 readonly: bool = False, **overrides: Any):
+        """Open (and, unless ``readonly``, create) the outbox at ``config.root``.
+
+        ``readonly``: for looking only (``edge-queue stats``/``ls``): nothing is created, locked or
+        changed, not even the recovery pass; an outbox that does not exist is an OutboxError."""
         if config is None:
             config = OutboxConfig(root=str(root) if root is not None else OutboxConfig.root, **overrides)
         elif root is not None or overrides:
@@ -56,25 +60,35 @@ class Outbox(Index, Recovery, Eviction):
         self.root = Path(config.root)
         self.items_dir = self.root / "items"
         self.db_path = self.root / "outbox.db"
+        self.readonly = readonly
         self._lock = threading.RLock()
         self._pinned: set[str] = set()
+        self._unlinked: list[str] = []  # files unlinked since the last write: their tombstones can go
         self._lock_fd: int | None = None
         self.owner = False
         self.recovered: dict[str, int] = {}
+        self._db = None  # type: ignore[assignment]
+        if readonly:
+            if not self.items_dir.is_dir():
+                raise OutboxError(f"outbox: no outbox at {self.root} (no {self.items_dir}); check --root")
+            self._db = self._connect(readonly=True)
+            return
         try:
             self.items_dir.mkdir(parents=True, exist_ok=True)
         except OSError as e:
             raise OutboxError(f"outbox: cannot create {self.items_dir}: {e.strerror}") from None
         self._take_ownership()
-        self._db = None  # type: ignore[assignment]
         try:
-            fresh_index = not self.db_path.exists()
-            self._db = self._connect()
+            try:
+                self._db = self._connect()
+            except ForeignIndex as e:
+                if not self.owner:
+                    raise
+                # Not an index of ours: set it aside untouched and index the item files afresh.
+                kept = rebuild_index(self.root, self.config.ttl_s, "foreign")
+                log.warning("%s; kept it as %s and rebuilt the index from %s", e, kept, self.items_dir)
+                self._db = self._connect()
             if self.owner:
-                if fresh_index and any(self._item_files()):
-                    # A missing index with item files present is a lost index, not a pile of orphans.
-                    log.warning("outbox: index %s missing; rebuilding it from %s", self.db_path, self.items_dir)
-                    self.recovered["rebuilt"] = self._reindex_files()
                 self.recovered.update(self._recover())
                 self._ensure_reserve()
         except BaseException:
@@ -84,17 +98,9 @@ class Outbox(Index, Recovery, Eviction):
     # ---------------------------------------------------------------- opening
 
     def _take_ownership(self) -> None:
-        try:
-            fd = os.open(self.root / "outbox.lock", os.O_RDWR | os.O_CREAT, 0o640)
-        except OSError as e:
-            raise OutboxError(f"outbox: cannot open {self.root / 'outbox.lock'}: {e.strerror}") from None
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            os.close(fd)
-            return  # another process owns it: we may read, enqueue and ack, but not run recovery
-        self._lock_fd = fd
-        self.owner = True
+        # Another process owns it: we may read, enqueue and ack, but not run recovery.
+        self._lock_fd = lock_outbox(self.root)
+        self.owner = self._lock_fd is not None
 
     def close(self) -> None:
         with self._lock:
@@ -158,7 +164,7 @@ class Outbox(Index, Recovery, Eviction):
         path = self.items_dir / f"{item_id}{ITEM_SUFFIX}"
 
         with self._lock:
-            self._check_open()
+            self._check_open(write=True)
             if path.exists() or self._db.execute("SELECT 1 FROM items WHERE id=?", (item_id,)).fetchone():
                 # Writing would replace the stored item's file: a caller-chosen id must be new.
                 raise ValueError(f"outbox: item id {item_id} is already stored")
@@ -177,7 +183,7 @@ class Outbox(Index, Recovery, Eviction):
             try:
                 write_atomic(path, blob, mode=0o640)
             except OSError as e:
-                if not is_disk_full(e):
+                if not is_disk_full(e, self.root):
                     raise OutboxError(f"outbox: cannot write {path}: {e.strerror}") from None
                 raise OutboxDiskFull(
                     f"outbox: disk full writing item {item_id} ({size} bytes) in {self.items_dir};"
@@ -187,9 +193,13 @@ class Outbox(Index, Recovery, Eviction):
             try:
                 victims = self._insert(item_id, priority, created, expires, size, meta)
             except BaseException as e:
+                if isinstance(e, sqlite3.IntegrityError) and self._db.execute(
+                        "SELECT 1 FROM items WHERE id=?", (item_id,)).fetchone():
+                    # A new owner's start-up pass indexed our finished file first: it is stored.
+                    return Enqueued(item_id, True, tuple(evicted))
                 unlink_quiet(path)
                 if isinstance(e, sqlite3.Error):
-                    if is_disk_full(e):
+                    if is_disk_full(e, self.root):
                         raise OutboxDiskFull(
                             f"outbox: disk full committing item {item_id} to {self.db_path}; item not stored,"
                             f" stored items intact{self._evicted_note(evicted)}"
@@ -223,6 +233,7 @@ class Outbox(Index, Recovery, Eviction):
                 db.execute("ROLLBACK")
                 return None
             self._delete_rows_in_txn(victims, "evicted")
+            db.execute("DELETE FROM removed WHERE id=?", (item_id,))
             db.execute(
                 "INSERT INTO items(id, priority, created, expires, nbytes, meta) VALUES(?,?,?,?,?,?)",
                 (item_id, priority, created, expires, size, json.dumps(meta, separators=(",", ":"))),
@@ -285,7 +296,7 @@ class Outbox(Index, Recovery, Eviction):
         if not ids:
             return 0
         with self._lock:
-            self._check_open()
+            self._check_open(write=True)
             gone = self._delete_rows(ids, "acked")
             for i in ids:
                 self._pinned.discard(i)
@@ -295,7 +306,7 @@ class Outbox(Index, Recovery, Eviction):
     def mark_failed(self, item_id: str, error: str, retry_at: float) -> int:
         """Record a failed attempt; the item is not offered again before ``retry_at`` (wall clock)."""
         with self._lock:
-            self._check_open()
+            self._check_open(write=True)
             self._db.execute(
                 "UPDATE items SET attempts=attempts+1, next_attempt=?, last_error=? WHERE id=?",
                 (retry_at, error[:500], item_id),
@@ -306,7 +317,7 @@ class Outbox(Index, Recovery, Eviction):
     def expire(self, now: float | None = None) -> list[str]:
         now = time.time() if now is None else now
         with self._lock:
-            self._check_open()
+            self._check_open(write=True)
             ids = [r[0] for r in self._db.execute(
                 "SELECT id FROM items WHERE expires IS NOT NULL AND expires <= ?", (now,))]
             ids = [i for i in ids if i not in self._pinned]
@@ -317,7 +328,7 @@ class Outbox(Index, Recovery, Eviction):
     def purge(self, ids: Iterable[str] | None = None, below_priority: float | None = None) -> int:
         """Delete items by id, or those below a priority, or (no argument) all of them."""
         with self._lock:
-            self._check_open()
+            self._check_open(write=True)
             if ids is not None:
                 ids = list(ids)
             elif below_priority is not None:
