@@ -38,3 +38,11 @@ if [[ ! -f $stamp || pyproject.toml -nt $stamp ]]; then
     "$VPY" -m pip install -q -e ".[train,dev,eval]"
     touch "$stamp"
 fi
+# MAVProxy, the ground station of tests/test_camera_protocol.py (headless, camera module only).
+# Not an extra: its declared dependencies pull vtk, matplotlib and the GUI opencv-python (which
+# would replace the drone's opencv-python-headless under the same cv2), none of which its
+# headless camera module uses; these four are what it imports. 29 MB, about 5 s.
+if ! "$VPY" -c "import MAVProxy, defusedxml, pynmeagps, serial" 2>/dev/null; then
+    echo "setup: installing MAVProxy 1.8.75 (without its GUI dependencies)"
+    "$VPY" -m pip install -q --no-deps MAVProxy==1.8.75 defusedxml==0.7.1 pynmeagps==1.1.8 pyserial==3.5
+fi

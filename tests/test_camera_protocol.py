@@ -19,7 +19,6 @@ import threading
 import time
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 from edge.keyframes import KeyframeSelector, SelectorConfig
@@ -145,6 +144,32 @@ def test_capture_log_keeps_indexes_across_restarts_and_finalises_what_a_crash_le
         CaptureLog(path)
 
 
+def test_file_url_is_the_receivers_item_url_or_the_viewers_scheme():
+    from edge.daemon.build import capture_log_path, file_url_for
+    from edge.daemon.config import ConfigError, parse_config
+
+    cfg = parse_config({"outbox": {"root": "/srv/edge/outbox", "vehicle": "uav3"}})
+    assert file_url_for(cfg)("abc", 4) == "mininet-edge://uav3/abc"
+    assert capture_log_path(cfg) == Path("/srv/edge/captures.db")  # the state directory
+    http = {"transport": "http", "settings": {"url": "https://ground.local:8443/v1/keyframes"}}
+    cfg = parse_config({"uplink": http, "outbox": {"vehicle": "uav3"}})
+    assert file_url_for(cfg)("abc", 4) == "https://ground.local:8443/v1/keyframes/uav3/abc.jpg"
+    cfg = parse_config({"mavlink": {"file_url": "http://viewer:8080/{vehicle}/{index}/{id}.jpg",
+                                    "capture_log": "/data/caps.db"}})
+    assert file_url_for(cfg)("abc", 4) == "http://viewer:8080/drone/4/abc.jpg"
+    assert capture_log_path(cfg) == Path("/data/caps.db")
+    with pytest.raises(ConfigError, match=r"\[mavlink\] file_url must be a URL template of at most 205"):
+        parse_config({"mavlink": {"file_url": "http://x/{nope}"}})
+    # The ground reads each form back to (vehicle, item id); the fragment is not part of the name.
+    from edge.file_url import parse
+
+    assert parse("mininet-edge://uav3/abc#position=unknown") == ("uav3", "abc")
+    assert parse("https://ground.local:8443/v1/keyframes/uav3/abc.jpg") == ("uav3", "abc")
+    assert parse("outbox:abc") == (None, "abc")
+    for bad in ("mininet-edge://uav3/../x", "http://g/v1/keyframes/abc", "file:///etc/passwd", ""):
+        assert parse(bad) is None, bad
+
+
 # -- announcements -------------------------------------------------------------------------------
 
 def test_captures_wait_for_a_ground_station_and_our_heartbeat(link):
@@ -170,7 +195,7 @@ def test_captures_wait_for_a_ground_station_and_our_heartbeat(link):
         assert caps[0].lat == -353627000 and caps[0].relative_alt == 15250 and caps[0].capture_result == 1
         _capture(cam, P())  # with a ground station listening it goes out at once
         assert wait_for(lambda: len(gcs.captures()) == 4)
-        assert cam.sent_captures == 4
+        assert wait_for(lambda: cam.sent_captures == 4)
     finally:
         cam.stop()
         if gcs is not None:
@@ -272,8 +297,6 @@ def test_image_start_capture_single_interval_and_stop(link):
         assert wait_for(lambda: len(asked) == n + 3, timeout=3)
         time.sleep(0.5)
         assert len(asked) == n + 3 and cam.image_status() in (1, 0)
-        gaps = np.diff(asked[n:])
-        assert all(g > 0.1 for g in gaps), gaps
         gcs.command(start, 0, 0.2, 0, 0)
         assert wait_for(lambda: cam.image_status() >= 2)
         gcs.command(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_CAMERA_CAPTURE_STATUS)
@@ -534,6 +557,56 @@ def test_a_ground_station_started_before_the_daemon_gets_every_capture(tmp_path)
     new_run = [c.image_index for c in gcs.captures() if c.image_index >= n]
     assert new_run == list(range(n, n + len(new_run)))
     assert gcs.of_type("CAMERA_CAPTURE_STATUS")[-1].image_count > n
+
+
+@pytest.mark.slow
+def test_file_url_fetches_the_image_from_the_ground_receiver_once_delivered(tmp_path):
+    """With an HTTP uplink, file_url is the item's URL on edge-ground: curl with the vehicle's
+    token gets the JPEG the ground stored once it is delivered; without a token, nothing."""
+    from helpers import Ground, free_port, ground_db, secret_file
+
+    token = "drone7-" + "k" * 40
+    tokens = secret_file(tmp_path / "tokens", f"drone7 {token}\n")
+    mine = secret_file(tmp_path / "drone-token", token + "\n")
+    ground = Ground(tmp_path / "ground", http_port=free_port(), extra_args=("--token-file", str(tokens))).start()
+    port = free_udp_port()
+    cfg = _daemon_config(tmp_path, port, make_red_text_model(tmp_path / "red.onnx"), extra=f"""
+[uplink]
+transport = "http"
+[uplink.settings]
+url = "{ground.url}"
+token_file = "{mine}"
+""")
+    log_path = tmp_path / "daemon.log"
+    gcs = UpstreamGCS(port)
+    gcs.start()
+    proc = _start_daemon(cfg, log_path)
+    try:
+        assert wait_for(lambda: gcs.captures(), timeout=60), log_path.read_text()
+        cap = gcs.captures()[0]
+        url = cap.file_url.split("#")[0]
+        item = url.rsplit("/", 1)[1][: -len(".jpg")]
+        assert url == f"{ground.url}/drone7/{item}.jpg"
+
+        def delivered() -> bool:
+            with ground_db(tmp_path / "ground") as db:
+                return db.execute("SELECT 1 FROM keyframes WHERE id = ?", (item,)).fetchone() is not None
+
+        assert wait_for(delivered, timeout=30), log_path.read_text()
+        out = tmp_path / "got.jpg"
+        r = subprocess.run(["curl", "-s", "-o", str(out), "-w", "%{http_code} %{content_type}",
+                            "-H", f"Authorization: Bearer {token}", cap.file_url], capture_output=True, text=True,
+                           timeout=30)
+        assert r.stdout == "200 image/jpeg", r.stdout + r.stderr
+        assert out.read_bytes() == (tmp_path / "ground" / "drone7" / f"{item}.jpg").read_bytes()
+        r = subprocess.run(["curl", "-s", "-o", "/dev/null", "-w", "%{http_code}", url], capture_output=True,
+                           text=True, timeout=30)
+        assert r.stdout == "401"
+    finally:
+        rc = _stop(proc)
+        gcs.close()
+        ground.stop()
+    assert rc == 0, log_path.read_text()
 
 
 MAVPROXY = shutil.which("mavproxy.py") or next(

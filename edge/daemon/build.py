@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from edge.camera import Camera, CameraError
-from edge.daemon.config import CameraSection, DaemonConfig, MavlinkSection, ModelSection, SelectionSection
+from edge.daemon.config import CameraSection, DaemonConfig, ModelSection, SelectionSection
 
 __all__ = ["DaemonError", "resolve_threads", "pin_current_thread", "load_segmenter", "build_selector",
            "open_outbox", "build_uplink", "feed_radio_status", "open_camera", "buffer_cap", "auto_buffer", "grown_buffer",
@@ -183,21 +183,19 @@ def capture_log_path(cfg: DaemonConfig) -> Path:
 
 
 def file_url_for(cfg: DaemonConfig) -> Callable[[str, int], str]:
-    """CAMERA_IMAGE_CAPTURED.file_url of outbox item ``id``: ``[mavlink] file_url`` (a template with
-    {vehicle}, {id}, {index}); else, with an HTTP uplink, the item under the receiver's URL it is
-    POSTed to (``<url>/<vehicle>/<id>.jpg``, fetchable once delivered); else the scheme
-    ``mininet-edge://<vehicle>/<id>`` that the ground viewer resolves (docs/daemon.md)."""
-    template = cfg.mavlink.file_url
-    if not template:
-        url = str(cfg.uplink.settings.get("url", "")) if cfg.uplink.transport == "http" else ""
-        if not url and cfg.uplink.transport == "http":
-            from edge.outbox.transports import transport_config
+    """CAMERA_IMAGE_CAPTURED.file_url of outbox item ``id`` with image index ``index``: ``[mavlink]
+    file_url``, else the item's URL on an HTTP receiver, else ``mininet-edge://<vehicle>/<id>``
+    (``edge.file_url``)."""
+    from edge import file_url
 
-            url = transport_config("http", cfg.uplink.settings).url  # its default
-        template = (url.rstrip("/").replace("{", "{{").replace("}", "}}") + "/{vehicle}/{id}.jpg" if url
-                    else "mininet-edge://{vehicle}/{id}")
+    http_url = ""
+    if cfg.uplink.transport == "http":
+        from edge.outbox.transports import transport_config
+
+        http_url = transport_config("http", cfg.uplink.settings).url  # its default when not set
+    template = file_url.template_for(cfg.mavlink.file_url, cfg.uplink.transport, http_url)
     vehicle = cfg.outbox.vehicle
-    return lambda item_id, index: template.format(vehicle=vehicle, id=item_id, index=index)
+    return lambda item_id, index: file_url.render(template, vehicle, item_id, index)
 
 
 def open_mavlink(cfg: DaemonConfig, camera: Camera, healthy: Callable[[], bool],

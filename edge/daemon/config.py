@@ -120,11 +120,9 @@ def _message_names(v) -> bool:
 
 
 def _url_template_ok(v: str) -> bool:
-    try:
-        v.format(vehicle="v", id="i", index=0)
-    except (KeyError, IndexError, ValueError):
-        return False
-    return len(v) <= 205  # CAMERA_IMAGE_CAPTURED.file_url
+    from edge.file_url import check_template
+
+    return check_template(v) is None
 
 
 @dataclass(frozen=True)
@@ -150,8 +148,8 @@ class MavlinkSection:
     # capture_log "" = captures.db in the state directory (beside the outbox's directory);
     # file_url "" = the item's URL on the HTTP ground receiver, else mininet-edge://{vehicle}/{id}.
     capture_log: str = key("", types=(str,))
-    file_url: str = key("", types=(str,), check=lambda v: _url_template_ok(v),
-                        means="a URL template using only {vehicle}, {id} and {index}")
+    file_url: str = key("", types=(str,), check=_url_template_ok,
+                        means="a URL template of at most 205 characters using only {vehicle}, {id} and {index}")
     pose_wait_s: float = key(3.0, types=_NUMBER, check=_nonneg, means=">= 0")
     resend_hz: float = key(20.0, types=_NUMBER, check=_pos, means="> 0")
 

@@ -40,6 +40,7 @@ from typing import Callable
 from ..token_bucket import TokenBucket
 from ..worker import Worker
 from .capture_log import UNKNOWN_POSITION, Capture, CaptureLog, CaptureLogError
+from .capture_trigger import CaptureTrigger
 from .link import MavlinkLink, mavlink
 from .telemetry import Telemetry
 
@@ -121,7 +122,7 @@ class CameraComponent(Worker):
         self.resolution = resolution
         self.mount_q = tuple(float(v) for v in mount_q)  # camera frame relative to the vehicle body
         self.pose_at = pose_at
-        self.request_capture = request_capture
+        self.trigger = CaptureTrigger(request_capture, link.source_component) if request_capture else None
         self.file_url = file_url
         self.capacity_mib = capacity_mib
         self.pose_wait_s = pose_wait_s
@@ -135,9 +136,7 @@ class CameraComponent(Worker):
         self._greeted = False        # our HEARTBEAT went out since a ground station (re)appeared
         self._cursor = -1            # last index announced in this run
         self._bucket = TokenBucket(max(resend_hz, 0.1), max(1.0, resend_hz))
-        self._manual_outstanding = 0
-        self._interval: list | None = None   # [period_s, shots left or None (forever), next due]
-        self._last_sequence = 0
+        self._log_error_at = -1e9
         Worker.__init__(self)
         self._boot = time.monotonic()
         link.add_handler("COMMAND_LONG", self._on_command)
@@ -156,7 +155,8 @@ class CameraComponent(Worker):
                         mavlink.MAV_TYPE_CAMERA, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, mavlink.MAV_STATE_ACTIVE))
                     self.heartbeats += ok
                     self._greeted = self._greeted or (ok and self.gcs_present(now))
-            self._service_interval(now)
+            if self.trigger is not None:
+                self.trigger.service(now)
             self._step(now)
             self._stop.wait(_TICK_S)
         # Stopping: the last captures get a moment for their pose, then are final (and announced
@@ -171,8 +171,10 @@ class CameraComponent(Worker):
         try:
             self._finalise_ready(now, force)
             self._send_due(now)
-        except CaptureLogError as e:
-            self.link._log_limited("capture-log", f"mavlink: {e}")
+        except CaptureLogError as e:  # a failing disk: retried every tick, logged every 10 s
+            if now - self._log_error_at >= 10.0:
+                self._log_error_at = now
+                log.error("mavlink: %s; captures wait until it can be written", e)
 
     # -- captures ----------------------------------------------------------------------------
 
@@ -189,11 +191,11 @@ class CameraComponent(Worker):
         ``pose`` is anything with ``lat``, ``lon`` (deg), ``alt`` (m MSL), ``relative_alt`` (m),
         ``q`` (w, x, y, z; vehicle attitude) and ``extrapolated`` attributes, or None. The
         quaternion sent is the camera's: the vehicle attitude composed with ``mount_q``."""
-        self.log.mark_stored(index, stored)
-        if manual:
-            with self._lock:
-                self._manual_outstanding = max(0, self._manual_outstanding - 1)
+        if manual and self.trigger is not None:
+            self.trigger.delivered()
+        # Queued first: the indexes stay in order even when the log cannot be written just now.
         self._pending.append(_Pending(index, t, pose, stored, item_id, time.monotonic()))
+        self.log.mark_stored(index, stored)
 
     def _finalise_ready(self, now: float, force: bool) -> None:
         while self._pending:
@@ -308,22 +310,18 @@ class CameraComponent(Worker):
     def _send_information(self) -> None:
         w, h = self.resolution
         boot_ms = self._boot_ms(time.monotonic())
-        flags = mavlink.CAMERA_CAP_FLAGS_CAPTURE_IMAGE if self.request_capture is not None else 0
+        flags = mavlink.CAMERA_CAP_FLAGS_CAPTURE_IMAGE if self.trigger is not None else 0
         nan = float("nan")
         self.link.send(lambda mav: mav.camera_information_send(
             boot_ms, _chars(self.vendor, 32), _chars(self.model, 32), 0, nan, nan, nan, w, h, 0, flags, 0, b""))
 
     def image_status(self) -> int:
         """CAMERA_CAPTURE_STATUS.image_status: 0 idle, 1 capturing, 2 interval set, 3 both."""
-        with self._lock:
-            busy = self._manual_outstanding > 0
-            interval = self._interval is not None
-        return (2 if interval else 0) + (1 if busy else 0)
+        return self.trigger.image_status if self.trigger is not None else 0
 
     def _send_status(self) -> None:
         boot_ms = self._boot_ms(time.monotonic())
-        with self._lock:
-            period = float(self._interval[0]) if self._interval else 0.0
+        period = self.trigger.image_interval if self.trigger is not None else 0.0
         status, count, room = self.image_status(), self.log.image_count, float(self.capacity_mib())
         self.link.send(lambda mav: mav.camera_capture_status_send(boot_ms, status, 0, period, 0, room, count))
 
@@ -355,13 +353,12 @@ class CameraComponent(Worker):
         elif cmd == mavlink.MAV_CMD_REQUEST_CAMERA_CAPTURE_STATUS:
             self._ack(msg, mavlink.MAV_RESULT_ACCEPTED)
             self._send_status()
-        elif cmd == mavlink.MAV_CMD_IMAGE_START_CAPTURE and self.request_capture is not None:
-            result = self._start_capture(msg, addressed)
+        elif cmd == mavlink.MAV_CMD_IMAGE_START_CAPTURE and self.trigger is not None:
+            result = self.trigger.start(msg.param1, msg.param2, msg.param3, msg.param4, addressed)
             if result is not None:
                 self._ack(msg, result)
-        elif cmd == mavlink.MAV_CMD_IMAGE_STOP_CAPTURE and self.request_capture is not None:
-            with self._lock:
-                self._interval = None
+        elif cmd == mavlink.MAV_CMD_IMAGE_STOP_CAPTURE and self.trigger is not None:
+            self.trigger.stop()
             self._ack(msg, mavlink.MAV_RESULT_ACCEPTED)
         elif addressed:
             self._ack(msg, mavlink.MAV_RESULT_UNSUPPORTED)
@@ -386,45 +383,3 @@ class CameraComponent(Worker):
             with self._lock:
                 self._ranges.append([first, min(last, count - 1)])
         return mavlink.MAV_RESULT_ACCEPTED
-
-    def _start_capture(self, msg, addressed: bool) -> int | None:
-        """MAV_CMD_IMAGE_START_CAPTURE: param1 camera (0 all, 1 our one sensor), param2 interval s,
-        param3 images (0 until IMAGE_STOP_CAPTURE, 1 one), param4 the single capture's sequence
-        number (a retransmitted command is not a second capture). None: not for us, no ACK."""
-        cam, interval, count, seq = msg.param1, msg.param2, msg.param3, msg.param4
-        if not all(math.isfinite(v) for v in (cam, interval, count, seq)):
-            return mavlink.MAV_RESULT_DENIED
-        if int(cam) not in (0, 1, self.link.source_component):
-            return mavlink.MAV_RESULT_DENIED if addressed else None
-        count = int(count)
-        if count < 0 or (count != 1 and not interval > 0):
-            return mavlink.MAV_RESULT_DENIED
-        if count == 1:
-            if seq and int(seq) == self._last_sequence:
-                return mavlink.MAV_RESULT_ACCEPTED  # the same command again: already captured
-            if not self._trigger():
-                return mavlink.MAV_RESULT_TEMPORARILY_REJECTED
-            self._last_sequence = int(seq)
-            return mavlink.MAV_RESULT_ACCEPTED
-        with self._lock:
-            self._interval = [float(interval), count or None, time.monotonic()]
-        return mavlink.MAV_RESULT_ACCEPTED
-
-    def _trigger(self) -> bool:
-        if not self.request_capture():
-            return False
-        with self._lock:
-            self._manual_outstanding += 1
-        return True
-
-    def _service_interval(self, now: float) -> None:
-        with self._lock:
-            iv = self._interval
-            if iv is None or now < iv[2]:
-                return
-            iv[2] = max(iv[2] + iv[0], now)  # a late shot does not make the next ones bunch up
-        if self._trigger() and iv[1] is not None:
-            with self._lock:
-                iv[1] -= 1
-                if iv[1] <= 0 and self._interval is iv:
-                    self._interval = None
