@@ -25,6 +25,7 @@ async function api(path, options = {}) {
 // -- formatting -----------------------------------------------------------------------------
 
 const num = (v, digits = 3) => (v === null || v === undefined ? "–" : Number(v).toFixed(digits));
+const short = (v) => (v === null || v === undefined ? "–" : Math.abs(v) >= 100 ? Number(v).toFixed(0) : Number(v).toFixed(2));
 function utc(sec, withDate = true) {
   if (sec === null || sec === undefined) { return "–"; }
   const s = new Date(sec * 1000).toISOString();
@@ -57,10 +58,10 @@ function svg(tag, attrs = {}, text) {
 }
 const kfUrl = (id) => `/v1/vehicles/${encodeURIComponent(state.vehicle)}/keyframes/${encodeURIComponent(id)}`;
 const score = (k) => (k.sc_semantic !== null && k.sc_semantic !== undefined ? k.sc_semantic : k.sc_quality);
-// Keyframe colour by score: grey (none) or blue (low) to orange (high).
-function scoreColour(s) {
+// Keyframe colour by score within [lo, hi] (scores are not on one scale): grey (none), blue (low) to orange (high).
+function scoreColour(s, lo = 0, hi = 1) {
   if (s === null || s === undefined) { return "#9aa4ae"; }
-  const x = Math.max(0, Math.min(1, s));
+  const x = hi > lo ? Math.max(0, Math.min(1, (s - lo) / (hi - lo))) : 1;
   return `hsl(${Math.round(210 - 180 * x)}, 75%, ${Math.round(48 - 6 * x)}%)`;
 }
 
@@ -282,7 +283,7 @@ function tile(k) {
   img.src = k.image_url;
   const cap = el("figcaption");
   cap.append(el("span", "", utc(k.created, false)));
-  const b = el("b", "", score(k) === null || score(k) === undefined ? "–" : num(score(k), 2));
+  const b = el("b", "", short(score(k)));
   b.title = k.sc_semantic !== null && k.sc_semantic !== undefined ? "semantic score" : "quality score";
   cap.append(b);
   f.append(img, cap);
@@ -345,12 +346,14 @@ function drawTrack(track) {
   box.append(svg("rect", { class: "start", x: sx(xy[0][0]) - 7, y: sy(xy[0][1]) - 7, width: 14, height: 14 }));
   const last = xy[xy.length - 1];
   box.append(svg("circle", { class: "latest", cx: sx(last[0]), cy: sy(last[1]), r: 10 }));
+  const scores = pts.map((p) => p.score).filter((v) => v !== null && v !== undefined);
+  const lo = Math.min(0, ...scores), hi = Math.max(1, ...scores);
   pts.forEach((p, i) => {
     const c = svg("circle", {
       class: "kf" + (p.id === state.selected ? " selected" : ""), cx: sx(xy[i][0]), cy: sy(xy[i][1]), r: 5,
-      fill: scoreColour(p.score), "data-id": p.id,
+      fill: scoreColour(p.score, lo, hi), "data-id": p.id,
     });
-    c.append(svg("title", {}, `${utc(p.created, false)} · score ${num(p.score, 2)}` + (p.alt !== null ? ` · ${num(p.alt, 1)} m` : "")));
+    c.append(svg("title", {}, `${utc(p.created, false)} · score ${short(p.score)}` + (p.alt !== null ? ` · ${num(p.alt, 1)} m` : "")));
     c.addEventListener("click", () => { showDetail(p.id); });
     box.append(c);
   });
