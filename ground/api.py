@@ -15,15 +15,13 @@ import binascii
 import json
 import logging
 import math
-import re
 import sqlite3
 import threading
 import time
 from collections import OrderedDict
 from typing import Any
-from urllib.parse import urlsplit
 
-from edge.outbox.envelope import NAME_PATTERN
+from edge.file_url import parse as parse_file_url
 
 from .store import GroundStore
 
@@ -35,8 +33,6 @@ ORDERS = {"captured": "created", "received": "received"}  # ?order= -> the index
 MAX_LIMIT = 1000
 MAX_TRACK = 20000
 _PNG = b"\x89PNG\r\n\x1a\n"
-_NAME = re.compile(NAME_PATTERN)
-FILE_URL_SCHEME = "mininet-edge"  # CAMERA_IMAGE_CAPTURED.file_url mininet-edge://<vehicle>/<id> (docs/daemon.md)
 _SUMMARY_CACHE = 20000  # stored keyframes never change, so their parsed summaries are kept (LRU)
 
 # What each refusal status means for a drone's link (ground.http, ground.store).
@@ -246,18 +242,10 @@ class GroundAPI:
         """(vehicle, id) of a stored keyframe that a CAMERA_IMAGE_CAPTURED ``file_url`` names:
         ``mininet-edge://<vehicle>/<id>``, the receiver's item URL ``.../<vehicle>/<id>.jpg``, or
         ``outbox:<id>``. None when it names nothing stored here."""
-        u = urlsplit(file_url.strip())
-        vehicle, item_id = None, None
-        if u.scheme == FILE_URL_SCHEME:
-            vehicle, item_id = u.netloc, u.path.strip("/")
-        elif u.scheme == "outbox":
-            item_id = u.path
-        elif u.scheme in ("http", "https") and u.path.endswith(".jpg"):
-            parts = u.path[: -len(".jpg")].split("/")
-            if len(parts) >= 2:
-                vehicle, item_id = parts[-2], parts[-1]
-        if not item_id or not _NAME.match(item_id) or (vehicle is not None and not _NAME.match(vehicle)):
+        named = parse_file_url(file_url)
+        if named is None:
             return None
+        vehicle, item_id = named
         rows = self._query("SELECT vehicle FROM keyframes WHERE id=?", (item_id,))
         if not rows or (vehicle is not None and rows[0][0] != vehicle):
             return None
