@@ -12,6 +12,7 @@ import json
 import logging
 import math
 import re
+import sqlite3
 from pathlib import Path
 from typing import Any
 from urllib.parse import parse_qs, urlsplit
@@ -119,6 +120,9 @@ class Viewer:
             self._api_get(h, who, path, parse_qs(url.query))
         except _BadRequest as e:
             self._json(h, 400, {"error": str(e)})
+        except sqlite3.Error as e:  # a broken or locked index: say so, in one line
+            log.error("viewer: cannot read the store's index: %s", e)
+            self._json(h, 500, {"error": f"ground: cannot read the store's index: {e}"})
         return True
 
     def _api_get(self, h, who: Principal, path: str, q: dict[str, list[str]]) -> None:
