@@ -539,6 +539,11 @@ def test_a_ground_station_started_before_the_daemon_gets_every_capture(tmp_path)
     assert sorted({c.image_index for c in caps}) == list(range(n))
     assert any(it.meta["base_reason"] == "manual" for it in items)
     by_index = {it.meta["image_index"]: it.id for it in items}
+    # The capture's time_boot_ms is the autopilot's boot clock at the frame's own time (meta t is
+    # the frame's monotonic time, the same clock in every process here).
+    t_by_index = {it.meta["image_index"]: it.meta["t"] for it in items}
+    for c in posed:
+        assert abs(c.time_boot_ms - autopilot.boot_ns(t_by_index[c.image_index]) / 1e6) < 100, c
     assert all(c.file_url.split("#")[0] == f"mininet-edge://drone7/{by_index[c.image_index]}" for c in caps)
 
     # A restart on the same state directory: the indexes carry on and image_count says so.
