@@ -14,3 +14,17 @@ def shared_data() -> Path:
     if not SHARED_DATA.is_dir():
         pytest.skip(f"shared data not found at {SHARED_DATA} (only on the project's machines)")
     return SHARED_DATA
+
+
+@pytest.fixture()
+def udpin_link():
+    """A MavlinkLink listening on a free loopback UDP port (``.port``), as system 1 component 100
+    (the daemon's camera); not started: the test starts it, the fixture stops it."""
+    from edge.mavlink import MavlinkLink
+    from helpers import free_udp_port
+
+    port = free_udp_port()
+    lk = MavlinkLink(f"udpin:127.0.0.1:{port}", source_system=1, source_component=100)
+    lk.port = port
+    yield lk
+    lk.stop()

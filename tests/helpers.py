@@ -173,13 +173,19 @@ def writer(root: str, seed: int) -> None:
         n += 1
 
 
-def wait_for(cond, timeout: float, what: str) -> None:
+def poll(cond, timeout: float = 5.0, step: float = 0.02) -> bool:
+    """True as soon as ``cond()`` is, else False after ``timeout`` s (for ``assert poll(...), detail``)."""
     end = time.monotonic() + timeout
     while time.monotonic() < end:
         if cond():
-            return
-        time.sleep(0.05)
-    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+            return True
+        time.sleep(step)
+    return bool(cond())
+
+
+def wait_for(cond, timeout: float, what: str) -> None:
+    if not poll(cond, timeout, 0.05):
+        raise AssertionError(f"timed out after {timeout} s waiting for {what}")
 
 
 def free_udp_port() -> int:

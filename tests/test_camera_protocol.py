@@ -22,23 +22,16 @@ from pathlib import Path
 import pytest
 
 from edge.keyframes import KeyframeSelector, SelectorConfig
-from edge.mavlink import CameraComponent, CaptureLog, CaptureLogError, MavlinkLink, mavlink
+from edge.mavlink import CameraComponent, CaptureLog, CaptureLogError, mavlink
 from edge.mavlink.camera_component import quat_multiply
 from edge.mavlink.capture_log import UNKNOWN_POSITION, Capture
 from edge.pose import quat_from_euler
-from helpers import REPO, free_udp_port, make_red_text_model, texture, pan
+from helpers import REPO, free_udp_port, make_red_text_model, pan, poll, texture
 from pymavlink import mavutil
 
 INT32_MAX = 2**31 - 1
 
 
-def wait_for(pred, timeout=5.0, step=0.02):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if pred():
-            return True
-        time.sleep(step)
-    return pred()
 
 
 class UpstreamGCS(threading.Thread):
@@ -95,13 +88,6 @@ class P:
         self.extrapolated = extrapolated
 
 
-@pytest.fixture()
-def link():
-    port = free_udp_port()
-    lk = MavlinkLink(f"udpin:127.0.0.1:{port}", source_system=1, source_component=100)
-    lk.port = port
-    yield lk
-    lk.stop()
 
 
 def _capture(cam: CameraComponent, pose=None, *, stored=True, t=None, manual=False) -> int:
@@ -172,58 +158,58 @@ def test_file_url_is_the_receivers_item_url_or_the_viewers_scheme():
 
 # -- announcements -------------------------------------------------------------------------------
 
-def test_captures_wait_for_a_ground_station_and_our_heartbeat(link):
+def test_captures_wait_for_a_ground_station_and_our_heartbeat(udpin_link):
     """Captures made before any ground station was heard are not lost: they go out, in order,
     right after it has had our HEARTBEAT."""
-    cam = CameraComponent(link, None, heartbeat_hz=5)
-    link.start()
+    cam = CameraComponent(udpin_link, None, heartbeat_hz=5)
+    udpin_link.start()
     cam.start()
     gcs = None
     try:
         for _ in range(3):
             _capture(cam, P())
-        assert wait_for(lambda: cam.log.image_count == 3)
+        assert poll(lambda: cam.log.image_count == 3)
         time.sleep(0.3)
         assert cam.sent_captures == 0 and not cam.gcs_present()
-        gcs = UpstreamGCS(link.port, hello_s=1.0)
+        gcs = UpstreamGCS(udpin_link.port, hello_s=1.0)
         gcs.start()
-        assert wait_for(lambda: len(gcs.captures()) == 3), gcs.received
+        assert poll(lambda: len(gcs.captures()) == 3), gcs.received
         kinds = [m.get_type() for _, m in gcs.received]
         assert kinds.index("HEARTBEAT") < kinds.index("CAMERA_IMAGE_CAPTURED")
         caps = gcs.captures()
         assert [c.image_index for c in caps] == [0, 1, 2]
         assert caps[0].lat == -353627000 and caps[0].relative_alt == 15250 and caps[0].capture_result == 1
         _capture(cam, P())  # with a ground station listening it goes out at once
-        assert wait_for(lambda: len(gcs.captures()) == 4)
-        assert wait_for(lambda: cam.sent_captures == 4)
+        assert poll(lambda: len(gcs.captures()) == 4)
+        assert poll(lambda: cam.sent_captures == 4)
     finally:
         cam.stop()
         if gcs is not None:
             gcs.close()
 
 
-def test_capture_status_and_range_rerequests(link):
-    cam = CameraComponent(link, None, heartbeat_hz=10, capacity_mib=lambda: 123.5)
-    link.start()
+def test_capture_status_and_range_rerequests(udpin_link):
+    cam = CameraComponent(udpin_link, None, heartbeat_hz=10, capacity_mib=lambda: 123.5)
+    udpin_link.start()
     cam.start()
-    gcs = UpstreamGCS(link.port, hello_s=0.2)
+    gcs = UpstreamGCS(udpin_link.port, hello_s=0.2)
     gcs.start()
     try:
         for _ in range(6):
             _capture(cam, P())
-        assert wait_for(lambda: len(gcs.captures()) == 6)
+        assert poll(lambda: len(gcs.captures()) == 6)
         gcs.command(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_CAMERA_CAPTURE_STATUS)
-        assert wait_for(lambda: gcs.of_type("CAMERA_CAPTURE_STATUS"))
+        assert poll(lambda: gcs.of_type("CAMERA_CAPTURE_STATUS"))
         st = gcs.of_type("CAMERA_CAPTURE_STATUS")[-1]
         assert st.image_count == 6 and st.image_status == 0 and st.available_capacity == pytest.approx(123.5)
         gcs.command(mavlink.MAV_CMD_REQUEST_CAMERA_CAPTURE_STATUS, 1)  # the older command
-        assert wait_for(lambda: len(gcs.of_type("CAMERA_CAPTURE_STATUS")) == 2)
+        assert poll(lambda: len(gcs.of_type("CAMERA_CAPTURE_STATUS")) == 2)
 
         def ask(p2, p3):
             before = len(gcs.captures())
             n_acks = len(gcs.acks(mavlink.MAV_CMD_REQUEST_MESSAGE))
             gcs.command(mavlink.MAV_CMD_REQUEST_MESSAGE, 263, p2, p3)
-            assert wait_for(lambda: len(gcs.acks(mavlink.MAV_CMD_REQUEST_MESSAGE)) > n_acks)
+            assert poll(lambda: len(gcs.acks(mavlink.MAV_CMD_REQUEST_MESSAGE)) > n_acks)
             result = gcs.acks(mavlink.MAV_CMD_REQUEST_MESSAGE)[-1]
             time.sleep(0.5)  # paced at resend_hz: 20/s
             return result, [c.image_index for c in gcs.captures()[before:]]
@@ -238,7 +224,7 @@ def test_capture_status_and_range_rerequests(link):
         assert cam.resent_captures == 1 + 3 + 2 + 6
         # CAMERA_INFORMATION: no autopilot here, so our own start is the one time base.
         gcs.command(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_CAMERA_INFORMATION)
-        assert wait_for(lambda: gcs.of_type("CAMERA_INFORMATION"))
+        assert poll(lambda: gcs.of_type("CAMERA_INFORMATION"))
         info = gcs.of_type("CAMERA_INFORMATION")[-1]
         assert info.flags == 0  # no capture trigger wired: image capture is not advertised
         times = [m.time_boot_ms for m in (info, st, *gcs.captures()[:6])]
@@ -246,14 +232,14 @@ def test_capture_status_and_range_rerequests(link):
         # Anything else addressed to us is refused at once, not left to time out.
         gcs.command(mavlink.MAV_CMD_IMAGE_START_CAPTURE, 0, 0, 1, 1)
         gcs.command(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_CAMERA_SETTINGS)
-        assert wait_for(lambda: gcs.acks(mavlink.MAV_CMD_IMAGE_START_CAPTURE) == [mavlink.MAV_RESULT_UNSUPPORTED])
-        assert wait_for(lambda: gcs.acks(mavlink.MAV_CMD_REQUEST_MESSAGE)[-1] == mavlink.MAV_RESULT_UNSUPPORTED)
+        assert poll(lambda: gcs.acks(mavlink.MAV_CMD_IMAGE_START_CAPTURE) == [mavlink.MAV_RESULT_UNSUPPORTED])
+        assert poll(lambda: gcs.acks(mavlink.MAV_CMD_REQUEST_MESSAGE)[-1] == mavlink.MAV_RESULT_UNSUPPORTED)
     finally:
         gcs.close()
         cam.stop()
 
 
-def test_image_start_capture_single_interval_and_stop(link):
+def test_image_start_capture_single_interval_and_stop(udpin_link):
     asked: list[float] = []
     flowing = threading.Event()
     flowing.set()
@@ -263,20 +249,20 @@ def test_image_start_capture_single_interval_and_stop(link):
             asked.append(time.monotonic())
         return flowing.is_set()
 
-    cam = CameraComponent(link, None, heartbeat_hz=10, request_capture=request_capture)
-    link.start()
+    cam = CameraComponent(udpin_link, None, heartbeat_hz=10, request_capture=request_capture)
+    udpin_link.start()
     cam.start()
-    gcs = UpstreamGCS(link.port, hello_s=0.2)
+    gcs = UpstreamGCS(udpin_link.port, hello_s=0.2)
     gcs.start()
     start = mavlink.MAV_CMD_IMAGE_START_CAPTURE
     try:
         gcs.command(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_CAMERA_INFORMATION)
-        assert wait_for(lambda: gcs.of_type("CAMERA_INFORMATION"))
+        assert poll(lambda: gcs.of_type("CAMERA_INFORMATION"))
         assert gcs.of_type("CAMERA_INFORMATION")[-1].flags & mavlink.CAMERA_CAP_FLAGS_CAPTURE_IMAGE
         gcs.command(start, 0, 0, 1, 1)          # one image, sequence 1
         gcs.command(start, 0, 0, 1, 1)          # the same command retransmitted: no second image
         gcs.command(start, 0, 0, 1, 2)
-        assert wait_for(lambda: len(gcs.acks(start)) == 3)
+        assert poll(lambda: len(gcs.acks(start)) == 3)
         assert gcs.acks(start) == [mavlink.MAV_RESULT_ACCEPTED] * 3 and len(asked) == 2
         assert cam.image_status() == 1  # two captures asked for, none delivered yet
         _capture(cam, P(), manual=True)
@@ -284,28 +270,28 @@ def test_image_start_capture_single_interval_and_stop(link):
         assert cam.image_status() == 0
         gcs.command(start, 7, 0, 1, 3)          # not one of our sensors
         gcs.command(start, 0, 0, 2, 0)          # several images need an interval
-        assert wait_for(lambda: len(gcs.acks(start)) == 5)
+        assert poll(lambda: len(gcs.acks(start)) == 5)
         assert gcs.acks(start)[3:] == [mavlink.MAV_RESULT_DENIED] * 2 and len(asked) == 2
         flowing.clear()                         # no frames: try again later
         gcs.command(start, 0, 0, 1, 4)
-        assert wait_for(lambda: len(gcs.acks(start)) == 6)
+        assert poll(lambda: len(gcs.acks(start)) == 6)
         assert gcs.acks(start)[-1] == mavlink.MAV_RESULT_TEMPORARILY_REJECTED
         flowing.set()
         # An interval of 0.2 s for 3 images, then one that runs until IMAGE_STOP_CAPTURE.
         n = len(asked)
         gcs.command(start, 0, 0.2, 3, 0)
-        assert wait_for(lambda: len(asked) == n + 3, timeout=3)
+        assert poll(lambda: len(asked) == n + 3, timeout=3)
         time.sleep(0.5)
         assert len(asked) == n + 3 and cam.image_status() in (1, 0)
         gcs.command(start, 0, 0.2, 0, 0)
-        assert wait_for(lambda: cam.image_status() >= 2)
+        assert poll(lambda: cam.image_status() >= 2)
         gcs.command(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_CAMERA_CAPTURE_STATUS)
-        assert wait_for(lambda: gcs.of_type("CAMERA_CAPTURE_STATUS"))
+        assert poll(lambda: gcs.of_type("CAMERA_CAPTURE_STATUS"))
         st = gcs.of_type("CAMERA_CAPTURE_STATUS")[-1]
         assert st.image_status >= 2 and st.image_interval == pytest.approx(0.2)
         time.sleep(0.5)
         gcs.command(mavlink.MAV_CMD_IMAGE_STOP_CAPTURE)
-        assert wait_for(lambda: gcs.acks(mavlink.MAV_CMD_IMAGE_STOP_CAPTURE) == [mavlink.MAV_RESULT_ACCEPTED])
+        assert poll(lambda: gcs.acks(mavlink.MAV_CMD_IMAGE_STOP_CAPTURE) == [mavlink.MAV_RESULT_ACCEPTED])
         m = len(asked)
         assert m >= n + 3 + 2
         time.sleep(0.5)
@@ -321,15 +307,15 @@ def _offline(link) -> None:
     link.send = lambda fn: True  # not opened: only what the log records is checked
 
 
-def test_a_capture_without_a_pose_is_position_unknown_never_0_0(link):
-    _offline(link)
-    cam = CameraComponent(link, None, heartbeat_hz=0, pose_wait_s=0.2,
+def test_a_capture_without_a_pose_is_position_unknown_never_0_0(udpin_link):
+    _offline(udpin_link)
+    cam = CameraComponent(udpin_link, None, heartbeat_hz=0, pose_wait_s=0.2,
                           file_url=lambda item, index: f"http://ground/v1/keyframes/drone/{item}.jpg").start()
     try:
         _capture(cam, None)
         _capture(cam, P(extrapolated=True))     # only the nearest sample, not an interpolation
         _capture(cam, P(), stored=False)        # the outbox could not keep it
-        assert wait_for(lambda: cam.log.image_count == 3)
+        assert poll(lambda: cam.log.image_count == 3)
         none, nearest, failed = cam.log.range(0, 2)
         for c in (none, nearest):
             assert c.ok and c.lat_e7 == UNKNOWN_POSITION == c.lon_e7 and not c.position_known
@@ -340,32 +326,32 @@ def test_a_capture_without_a_pose_is_position_unknown_never_0_0(link):
         cam.stop()
 
 
-def test_a_capture_is_held_until_its_pose_can_be_interpolated(link):
+def test_a_capture_is_held_until_its_pose_can_be_interpolated(udpin_link):
     """Selected before the pose is known (the samples after the frame have not arrived yet): the
     announcement waits and then carries the interpolated pose."""
-    _offline(link)
+    _offline(udpin_link)
     poses = {"now": P(extrapolated=True)}
-    cam = CameraComponent(link, None, heartbeat_hz=0, pose_wait_s=5.0, pose_at=lambda t: poses["now"]).start()
+    cam = CameraComponent(udpin_link, None, heartbeat_hz=0, pose_wait_s=5.0, pose_at=lambda t: poses["now"]).start()
     try:
         _capture(cam, None)
         time.sleep(0.3)
         assert cam.log.image_count == 0  # still waiting, not announced with a guess
         poses["now"] = P(lat=-35.0, lon=149.0)
-        assert wait_for(lambda: cam.log.image_count == 1, timeout=2)
+        assert poll(lambda: cam.log.image_count == 1, timeout=2)
         c = cam.log.get(0)
         assert (c.lat_e7, c.lon_e7) == (-350000000, 1490000000) and c.ok
     finally:
         cam.stop()
 
 
-def test_capture_quaternion_is_vehicle_attitude_composed_with_the_mount(link):
-    _offline(link)
+def test_capture_quaternion_is_vehicle_attitude_composed_with_the_mount(udpin_link):
+    _offline(udpin_link)
     down = quat_from_euler(0.0, math.radians(-90), 0.0)
-    cam = CameraComponent(link, None, heartbeat_hz=0, mount_q=down).start()
+    cam = CameraComponent(udpin_link, None, heartbeat_hz=0, mount_q=down).start()
     yaw_east = quat_from_euler(0.0, 0.0, math.radians(90))
     try:
         _capture(cam, P(lat=1.0, lon=2.0, alt=3.0, relative_alt=None, q=yaw_east))
-        assert wait_for(lambda: cam.log.image_count == 1)
+        assert poll(lambda: cam.log.image_count == 1)
         c = cam.log.get(0)
     finally:
         cam.stop()
@@ -479,23 +465,23 @@ def test_a_ground_station_started_before_the_daemon_gets_every_capture(tmp_path)
     try:
         # No autopilot yet: the first capture has neither pose nor time; after pose_wait_s it is
         # announced as captured with position and time unknown, never at 0, 0.
-        assert wait_for(lambda: gcs.captures(), timeout=60), log_path.read_text()
+        assert poll(lambda: gcs.captures(), timeout=60), log_path.read_text()
         first = gcs.captures()[0]
         assert first.image_index == 0 and first.capture_result == 1
         assert first.lat == INT32_MAX and first.lon == INT32_MAX and first.time_utc == 0
         assert first.file_url.startswith("mininet-edge://drone7/") and first.file_url.endswith("#position=unknown")
         # Now the autopilot: the real flight (its 2015 GPS time, not this host's clock).
         autopilot = RecordedAutopilot(SAMPLES / "flight_slice.tlog", f"udpout:127.0.0.1:{port}").start()
-        assert wait_for(lambda: any(c.lat != INT32_MAX for c in gcs.captures()), timeout=40), log_path.read_text()
+        assert poll(lambda: any(c.lat != INT32_MAX for c in gcs.captures()), timeout=40), log_path.read_text()
         # The operator's trigger: one image now, the best frame since the last keyframe.
         gcs.command(mavlink.MAV_CMD_IMAGE_START_CAPTURE, 0, 0, 1, 1)
-        assert wait_for(lambda: gcs.acks(mavlink.MAV_CMD_IMAGE_START_CAPTURE), timeout=5)
+        assert poll(lambda: gcs.acks(mavlink.MAV_CMD_IMAGE_START_CAPTURE), timeout=5)
         assert gcs.acks(mavlink.MAV_CMD_IMAGE_START_CAPTURE) == [mavlink.MAV_RESULT_ACCEPTED]
         n_before = len(gcs.captures())
-        assert wait_for(lambda: len(gcs.captures()) > n_before, timeout=10)
+        assert poll(lambda: len(gcs.captures()) > n_before, timeout=10)
         # image_count from CAMERA_CAPTURE_STATUS, and every index below it received exactly once.
         gcs.command(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_CAMERA_CAPTURE_STATUS)
-        assert wait_for(lambda: gcs.of_type("CAMERA_CAPTURE_STATUS"), timeout=5)
+        assert poll(lambda: gcs.of_type("CAMERA_CAPTURE_STATUS"), timeout=5)
         count = gcs.of_type("CAMERA_CAPTURE_STATUS")[-1].image_count
         time.sleep(0.5)
         firsts = [c.image_index for c in gcs.captures()]
@@ -503,9 +489,9 @@ def test_a_ground_station_started_before_the_daemon_gets_every_capture(tmp_path)
         # A range again (1..2), then everything (-1).
         gcs.command(mavlink.MAV_CMD_REQUEST_MESSAGE, 263, 1, 2)
         gcs.command(mavlink.MAV_CMD_REQUEST_MESSAGE, 263, -1, 0)
-        assert wait_for(lambda: sum(1 for c in gcs.captures() if c.image_index == 1) == 3, timeout=10)
+        assert poll(lambda: sum(1 for c in gcs.captures() if c.image_index == 1) == 3, timeout=10)
         gcs.command(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_CAMERA_INFORMATION)
-        assert wait_for(lambda: gcs.of_type("CAMERA_INFORMATION"), timeout=5)
+        assert poll(lambda: gcs.of_type("CAMERA_INFORMATION"), timeout=5)
         boot_now = autopilot.boot_ns() / 1e6
         t_info = next(t for t, m in reversed(gcs.received) if m.get_type() == "CAMERA_INFORMATION")
         info = gcs.of_type("CAMERA_INFORMATION")[-1]
@@ -551,11 +537,11 @@ def test_a_ground_station_started_before_the_daemon_gets_every_capture(tmp_path)
     gcs.start()
     proc = _start_daemon(cfg, log_path)
     try:
-        assert wait_for(lambda: any(c.image_index >= n for c in gcs.captures()), timeout=60), log_path.read_text()
+        assert poll(lambda: any(c.image_index >= n for c in gcs.captures()), timeout=60), log_path.read_text()
         gcs.command(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_CAMERA_CAPTURE_STATUS)
-        assert wait_for(lambda: gcs.of_type("CAMERA_CAPTURE_STATUS"), timeout=5)
+        assert poll(lambda: gcs.of_type("CAMERA_CAPTURE_STATUS"), timeout=5)
         gcs.command(mavlink.MAV_CMD_REQUEST_MESSAGE, 263, 0, 0)  # from the last run
-        assert wait_for(lambda: any(c.image_index == 0 for c in gcs.captures()), timeout=5)
+        assert poll(lambda: any(c.image_index == 0 for c in gcs.captures()), timeout=5)
     finally:
         assert _stop(proc) == 0, log_path.read_text()
         gcs.close()
@@ -587,7 +573,7 @@ token_file = "{mine}"
     gcs.start()
     proc = _start_daemon(cfg, log_path)
     try:
-        assert wait_for(lambda: gcs.captures(), timeout=60), log_path.read_text()
+        assert poll(lambda: gcs.captures(), timeout=60), log_path.read_text()
         cap = gcs.captures()[0]
         url = cap.file_url.split("#")[0]
         item = url.rsplit("/", 1)[1][: -len(".jpg")]
@@ -597,7 +583,7 @@ token_file = "{mine}"
             with ground_db(tmp_path / "ground") as db:
                 return db.execute("SELECT 1 FROM keyframes WHERE id = ?", (item,)).fetchone() is not None
 
-        assert wait_for(delivered, timeout=30), log_path.read_text()
+        assert poll(delivered, timeout=30), log_path.read_text()
         out = tmp_path / "got.jpg"
         r = subprocess.run(["curl", "-s", "-o", str(out), "-w", "%{http_code} %{content_type}",
                             "-H", f"Authorization: Bearer {token}", cap.file_url], capture_output=True, text=True,
@@ -649,14 +635,14 @@ def test_mavproxy_camera_module_sees_the_daemon(tmp_path):
         mp.stdin.flush()
 
     try:
-        assert wait_for(lambda: said("Camera 100 image 0 captured at mininet-edge://drone7/"), timeout=60), \
+        assert poll(lambda: said("Camera 100 image 0 captured at mininet-edge://drone7/"), timeout=60), \
             mp_out.read_text()[-3000:] + log_path.read_text()[-3000:]
         command("camera status")
-        assert wait_for(lambda: said("MiniNet Edge edge-daemon (1:100)"), timeout=10), mp_out.read_text()[-3000:]
+        assert poll(lambda: said("MiniNet Edge edge-daemon (1:100)"), timeout=10), mp_out.read_text()[-3000:]
         text = mp_out.read_text()
         n = text.count("Camera 100 image")
         command("camera photo")
-        assert wait_for(lambda: mp_out.read_text().count("Camera 100 image") > n, timeout=15), mp_out.read_text()[-3000:]
+        assert poll(lambda: mp_out.read_text().count("Camera 100 image") > n, timeout=15), mp_out.read_text()[-3000:]
 
         def photos() -> list[int]:
             return [int(w.split("=")[1]) for w in mp_out.read_text(errors="replace").split() if w.startswith("photos=")]

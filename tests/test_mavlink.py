@@ -13,20 +13,13 @@ import pytest
 
 from edge.mavlink import MavlinkError, MavlinkLink, Telemetry, TimesyncFilter, mavlink, parse_connection
 from edge.pose import quat_from_euler
-from helpers import free_udp_port
+from helpers import free_udp_port, poll
 from pymavlink import mavutil
 
 # The fake autopilot "booted" 5 s before this module was imported: its boot clock = monotonic − this.
 BOOT_OFFSET_NS = time.monotonic_ns() - 5_000_000_000
 
 
-def wait_for(pred, timeout=5.0, step=0.02):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if pred():
-            return True
-        time.sleep(step)
-    return pred()
 
 
 class FakeAutopilot(threading.Thread):
@@ -75,13 +68,6 @@ class FakeAutopilot(threading.Thread):
         self.conn.close()
 
 
-@pytest.fixture()
-def link():
-    port = free_udp_port()
-    lk = MavlinkLink(f"udpin:127.0.0.1:{port}", source_system=1, source_component=100)
-    lk.port = port
-    yield lk
-    lk.stop()
 
 
 def test_parse_connection():
@@ -127,26 +113,26 @@ def test_timesync_filter_tracks_offset_rejects_outliers_and_resets():
     assert not any(jumped) and f.resets == 1 and f.samples == 0
 
 
-def test_autopilot_telemetry_timesync_rates_and_loss(link):
-    tel = Telemetry(link, rates_hz={"ATTITUDE_QUATERNION": 50, "GLOBAL_POSITION_INT": 10},
+def test_autopilot_telemetry_timesync_rates_and_loss(udpin_link):
+    tel = Telemetry(udpin_link, rates_hz={"ATTITUDE_QUATERNION": 50, "GLOBAL_POSITION_INT": 10},
                     timesync_hz=20, timeout_s=0.5)
     atts, poss, local = [], [], []
     tel.on_attitude.append(lambda t, q: atts.append((t, time.monotonic(), q)))
     tel.on_position.append(lambda t, *p: poss.append((t, p)))
     tel.on_local.append(lambda t, *p: local.append((t, p)))
-    link.start()
+    udpin_link.start()
     tel.start()
-    ap = FakeAutopilot(link.port)
+    ap = FakeAutopilot(udpin_link.port)
     ap.start()
     try:
-        assert wait_for(lambda: tel.autopilot == (1, 1))
-        assert wait_for(lambda: tel.timesync.usable, timeout=5)
-        assert wait_for(lambda: len(ap.intervals) == 2 and all(tel.interval_acked.values()))
+        assert poll(lambda: tel.autopilot == (1, 1))
+        assert poll(lambda: tel.timesync.usable, timeout=5)
+        assert poll(lambda: len(ap.intervals) == 2 and all(tel.interval_acked.values()))
         assert sorted(ap.intervals) == [(31, 20000.0), (33, 100000.0)]
         assert tel.state() == "ok" and tel.clock_source == "timesync"
         # The offset found is the fake autopilot's real one, to well under a frame period.
         assert abs(tel.timesync.offset_ns - BOOT_OFFSET_NS) < 5_000_000  # loopback on a loaded 2-core CI box
-        assert wait_for(lambda: len(atts) > 20 and len(poss) > 2)
+        assert poll(lambda: len(atts) > 20 and len(poss) > 2)
         # Samples are stamped on our clock near their arrival, not at the raw boot time.
         late = [t_arr - t for t, t_arr, _ in atts[-10:]]
         assert all(-0.005 < d < 0.05 for d in late), late
@@ -154,15 +140,15 @@ def test_autopilot_telemetry_timesync_rates_and_loss(link):
         assert local and local[-1][1] == pytest.approx((1.5, -2.0, -20.0))
     finally:
         ap.stop()
-    assert wait_for(lambda: tel.state() == "lost", timeout=3)
+    assert poll(lambda: tel.state() == "lost", timeout=3)
     tel.stop()
 
 
-def test_garbage_bytes_never_crash_the_reader(link):
+def test_garbage_bytes_never_crash_the_reader(udpin_link):
     seen = []
-    link.add_handler("HEARTBEAT", lambda m, t: seen.append(m))
-    link.add_handler("HEARTBEAT", lambda m, t: 1 / 0)  # a buggy handler must not stop dispatch either
-    link.start()
+    udpin_link.add_handler("HEARTBEAT", lambda m, t: seen.append(m))
+    udpin_link.add_handler("HEARTBEAT", lambda m, t: 1 / 0)  # a buggy handler must not stop dispatch either
+    udpin_link.start()
     rng = random.Random(8)
     s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     for i in range(400):
@@ -170,9 +156,9 @@ def test_garbage_bytes_never_crash_the_reader(link):
         data = bytes(rng.getrandbits(8) for _ in range(n))
         if i % 4 == 0:  # frames that look like MAVLink 1/2 starts with nonsense after them
             data = bytes([rng.choice((0xFD, 0xFE)), rng.randint(0, 255)]) + data
-        s.sendto(data, ("127.0.0.1", link.port))
+        s.sendto(data, ("127.0.0.1", udpin_link.port))
     time.sleep(0.5)
-    ap = mavutil.mavlink_connection(f"udpout:127.0.0.1:{link.port}", source_system=1, source_component=1)
+    ap = mavutil.mavlink_connection(f"udpout:127.0.0.1:{udpin_link.port}", source_system=1, source_component=1)
     try:
         # The last garbage may look like the start of a long packet that swallows the next few
         # hundred bytes; a live autopilot keeps sending, so the parser resynchronises.
@@ -181,9 +167,9 @@ def test_garbage_bytes_never_crash_the_reader(link):
             ap.mav.heartbeat_send(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 0, 4)
             time.sleep(0.05)
         assert seen
-        assert link._thread.is_alive()
-        assert link.stats.bad_data > 0
-        assert link.stats.handler_errors >= 1
+        assert udpin_link._thread.is_alive()
+        assert udpin_link.stats.bad_data > 0
+        assert udpin_link.stats.handler_errors >= 1
     finally:
         ap.close()
         s.close()
