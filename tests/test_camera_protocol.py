@@ -128,6 +128,10 @@ def test_capture_log_keeps_indexes_across_restarts_and_finalises_what_a_crash_le
     db.close()
     with pytest.raises(CaptureLogError, match="indexes are not 0..2"):
         CaptureLog(path)
+    garbage = tmp_path / "garbage.db"
+    garbage.write_bytes(b"not a database at all" * 100)
+    with pytest.raises(CaptureLogError, match=f"capture log {garbage}: cannot open: file is not a database"):
+        CaptureLog(garbage)
 
 
 def test_file_url_is_the_receivers_item_url_or_the_viewers_scheme():
@@ -221,6 +225,8 @@ def test_capture_status_and_range_rerequests(udpin_link):
         assert ask(9, 0) == (mavlink.MAV_RESULT_DENIED, [])                  # never taken
         assert ask(3, 1) == (mavlink.MAV_RESULT_DENIED, [])                  # end before start
         assert ask(-2, 0) == (mavlink.MAV_RESULT_DENIED, [])
+        assert ask(float("nan"), 0) == (mavlink.MAV_RESULT_DENIED, [])
+        assert ask(3e12, 0) == (mavlink.MAV_RESULT_DENIED, [])              # beyond int32: garbage
         assert cam.resent_captures == 1 + 3 + 2 + 6
         # CAMERA_INFORMATION: no autopilot here, so our own start is the one time base.
         gcs.command(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_CAMERA_INFORMATION)

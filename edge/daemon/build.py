@@ -212,7 +212,7 @@ def open_mavlink(cfg: DaemonConfig, camera: Camera, healthy: Callable[[], bool],
     try:
         captures = CaptureLog(capture_log_path(cfg), file_url)
     except CaptureLogError as e:
-        raise DaemonError(f"{e} (set [mavlink] capture_log to a writable path)") from None
+        raise DaemonError(f"{e} ([mavlink] capture_log)") from None
     if captures.recovered:
         log.warning("daemon: %d capture(s) of the last run were never finalised; kept with time and position "
                     "unknown", captures.recovered)

@@ -366,8 +366,8 @@ class CameraComponent(Worker):
     def _request_range(self, p2: float, p3: float) -> int:
         """MAV_CMD_REQUEST_MESSAGE(263): param2 the first index (-1: all), param3 0 (just that one),
         -1 (to the last) or the last index. Queues the range; returns the ACK's result."""
-        if not (math.isfinite(p2) and math.isfinite(p3)):
-            return mavlink.MAV_RESULT_DENIED
+        if not (math.isfinite(p2) and math.isfinite(p3)) or max(abs(p2), abs(p3)) >= 2**31:
+            return mavlink.MAV_RESULT_DENIED  # image_index is an int32
         first, end = int(p2), int(p3)
         count = self.log.image_count
         if first == -1:
