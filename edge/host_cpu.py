@@ -13,7 +13,7 @@ from pathlib import Path
 
 import psutil
 
-__all__ = ["cpu_flags", "isa_tier_from_flags", "host_cpu", "physical_core_cpus", "read_text"]
+__all__ = ["cpu_flags", "isa_tier_from_flags", "host_cpu", "host_line", "physical_core_cpus", "read_text"]
 
 _SYS_CPU = Path("/sys/devices/system/cpu")
 
@@ -114,3 +114,13 @@ def host_cpu() -> dict:
         "logical_cpus": psutil.cpu_count(logical=True),
         "hypervisor": "hypervisor" in flags,
     }
+
+
+def host_line() -> str:
+    """One line for a benchmark's header: CPU model, ISA tier, VNNI or not, cores, load average
+    (timings beside other jobs are inflated; process CPU time less so than wall time)."""
+    h = host_cpu()
+    vnni = any("vnni" in f for f in h["isa_flags"])
+    load = " / ".join(f"{x:.2f}" for x in os.getloadavg()) if hasattr(os, "getloadavg") else "n/a"
+    return (f"{h['model'] or h['arch']}, ISA {h['isa_tier']}, VNNI {'yes' if vnni else 'no'}, "
+            f"{h['physical_cores']} cores / {h['logical_cpus']} CPUs, load average {load}")

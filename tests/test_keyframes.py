@@ -103,7 +103,7 @@ def _run_visual(frames, **cfg):
         reason = trig.update(cv2.cvtColor(f, cv2.COLOR_BGR2GRAY))
         if reason:
             out.append((i, reason))
-            if reason not in ("first", "reinit"):
+            if reason not in ("first", "reinit", "new_map"):
                 trig.reset_reference(cv2.cvtColor(f, cv2.COLOR_BGR2GRAY))
     return out
 
@@ -129,21 +129,23 @@ def test_timer_rule_is_the_fixed_rate_floor_and_keyframes_a_cut_at_once():
 
 
 def test_orb_slam2_rule_relocalises_without_a_keyframe_and_waits_max_frames():
-    """Lost tracking (a cut) makes the next frame with enough keypoints the new reference, not a
-    keyframe; with more than max_frames keyframes in the map none follows for max_frames frames."""
+    """Lost tracking (a blank frame) and back to the mapped view: relocalised against the last
+    keyframe's ORB descriptors, no keyframe; with more than max_frames keyframes in the map none
+    follows for max_frames frames. A cut to an unmapped view starts a new map (a keyframe)."""
     tex, other = texture(2), texture(99)
+    blank = np.full_like(pan(tex, 0), 128)
+    trig = VisualTrigger(VisualTriggerConfig(max_frames=25))
+    reasons = [trig.update(cv2.cvtColor(f, cv2.COLOR_BGR2GRAY)) for f in [pan(tex, 0)] * 5 + [blank] + [pan(tex, 0)] * 5]
+    assert reasons == ["first"] + [None] * 10
+    assert trig.relocalisations == 1 and not trig.lost and trig.since_reloc == 4
     cut = _run_visual([pan(tex, 0)] * 10 + [pan(other, 0)] * 10, max_frames=25)
-    assert cut == [(0, "first")]  # a static new view: relocalised, nothing lost since
-    frames = [pan(tex, i, speed=4) for i in range(40)] + [pan(other, i, speed=4) for i in range(40)]
+    assert cut == [(0, "first"), (11, "new_map")]  # initialised on frames 10 and 11
+    frames = [pan(tex, i, speed=4) for i in range(40)] + [blank] + [pan(tex, 40 + i, speed=4) for i in range(30)]
     out = _run_visual(frames, max_frames=3)
     before = [i for i, _ in out if i < 40]
-    after = [i for i, _ in out if i >= 40]
-    assert len(before) > 3 and after  # more keyframes than max_frames before the cut, and some after
-    assert after[0] >= 40 + 3  # none in the max_frames frames after the relocalisation
-    trig = VisualTrigger(VisualTriggerConfig(max_frames=3))
-    for f in frames[:41]:
-        trig.update(cv2.cvtColor(f, cv2.COLOR_BGR2GRAY))
-    assert trig.since_reloc == 0 and trig.ref_count >= 50  # frame 40 became the reference
+    after = [i for i, _ in out if i > 40]
+    assert len(before) > 3 and after and all(r == "tracking" for i, r in out if i > 40)
+    assert after[0] >= 41 + 3  # relocalised at 41; none in the max_frames frames after it
 
 
 def test_visual_trigger_config_is_checked():

@@ -7,7 +7,9 @@
    sparser V-SLAM: every 2nd, every 5th), and every mode selects from the windows of those base
    keyframes, so all modes have the same number of keyframes at a budget. Each thinning phase is
    evaluated (at 20 %: 5 disjoint subsets) and the metrics averaged.
-4. Text: Tesseract on every keyframe; recall against a word list. Place: ORB bag-of-words
+4. Text: a reader (PP-OCRv4 by default, or Tesseract: ``edge.evaluation.ocr``) on every keyframe,
+   each frame read once whichever sets hold it; recall against a word list or the frame's own
+   ground truth. Place: ORB bag-of-words
    retrieval of the held-back queries against each keyframe set, scored with two labels
    (edge/evaluation/place.py): ``place`` counts a retrieved keyframe right when it brackets the
    query in time; ``place_verified`` when it passes a V-SLAM's geometric check against the query
@@ -17,12 +19,11 @@
 from __future__ import annotations
 
 import math
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import replace
 
 import numpy as np
 
-from edge.evaluation.ocr import keyframe_recall, read_words, text_metrics
+from edge.evaluation.ocr import keyframe_hits, keyframe_recall, make_reader, text_metrics
 from edge.evaluation.place import GeometricCheck, OrbVocabulary, paired_difference, retrieval_hits
 from edge.keyframes import KeyframeSelector, SelectorConfig
 
@@ -136,11 +137,15 @@ def _fold_split(frames, query_every: int, fold: int):
 
 def evaluate_recording(frames, config: SelectorConfig, segmenter, modes=("base", "quality", "semantic", "full"),
                        budgets=(100, 50, 20), words=None, query_every=10, ocr=True, place=True,
-                       ocr_jobs=2, max_phases: int = 5, words_of: dict[int, list[str]] | None = None,
-                       folds: int = 1, verify: bool = True, log=print) -> dict:
+                       reader=None, max_phases: int = 5, words_of: dict[int, list[str]] | None = None,
+                       folds: int = 1, verify: bool = True, read: dict[int, list[str]] | None = None,
+                       read_batch: int = 8, log=print) -> dict:
     """``frames``: list of (index, t, BGR image, pose). Returns the metrics as a JSON-able dict.
 
-    ``words_of`` (frame index → word list) replaces ``words`` where each scene has its own text.
+    ``words_of`` (frame index → the words present in that frame) replaces ``words`` where each
+    frame has its own ground truth. ``reader``: anything with ``words(images)`` (``name`` and
+    ``settings`` reported; default ``make_reader()``), fed ``read_batch`` frames a call; ``read``:
+    frame index → words already read (filled in here, so the caller can reuse it).
     ``folds`` (1 … ``query_every``): how many disjoint held-back query sets are evaluated, each
     with its own stream, base keyframes, selections and vocabulary. Which frames are held back moves
     every keyframe a little, and on a short recording that alone moves place top-1 by several
@@ -153,7 +158,9 @@ def evaluate_recording(frames, config: SelectorConfig, segmenter, modes=("base",
     modes = [m for m in modes if m in ("base", "quality", "random") or segmenter is not None]
     folds = max(1, min(int(folds), query_every or 1))
     by_id = {i: img for i, _, img, _ in frames}
-    read: dict[int, list[str]] = {}  # OCR of a frame is the same whichever fold selected it
+    read = {} if read is None else read  # what a frame reads is the same whichever fold selected it
+    if ocr and reader is None:
+        reader = make_reader()
     fold_sets, fold_ocr, n_queries, base_counts = [], [], 0, []
     labels = ("time", "verified") if verify else ("time",)
     fold_hits: dict[str, list] = {label: [] for label in labels}
@@ -167,6 +174,7 @@ def evaluate_recording(frames, config: SelectorConfig, segmenter, modes=("base",
 
     check = GeometricCheck(features_of)
     window_recall: dict = {}  # budget -> mode -> per-window recall, all phases and folds in one order
+    window_hits: dict = {}  # the same for words read per keyframe
     vocab_words = None
     for fold in range(folds):
         queries, stream_frames = _fold_split(frames, query_every, fold)
@@ -181,9 +189,11 @@ def evaluate_recording(frames, config: SelectorConfig, segmenter, modes=("base",
         needed = sorted({i for b in all_sets.values() for ph in b for m in modes for i in ph[m]})
         if ocr:
             todo = [i for i in needed if i not in read]
-            log(f"OCR: tesseract on {len(todo)} keyframes ({len(needed) - len(todo)} read in an earlier fold)")
-            with ThreadPoolExecutor(max_workers=max(1, ocr_jobs)) as pool:
-                read.update(zip(todo, pool.map(lambda i: read_words(by_id[i]), todo)))
+            log(f"OCR: {reader.name} on {len(todo)} keyframes ({len(needed) - len(todo)} read already)")
+            for k in range(0, len(todo), max(1, read_batch)):
+                chunk = todo[k : k + max(1, read_batch)]
+                read.update(zip(chunk, reader.words([by_id[i] for i in chunk])))
+
             def read_and_lists(ph_m):  # one keyframe set: words read, and the words to find on each
                 return ([read[i] for i in ph_m],
                         words, None if words_of is None else [words_of.get(i, []) for i in ph_m])
@@ -196,6 +206,8 @@ def evaluate_recording(frames, config: SelectorConfig, segmenter, modes=("base",
                     for m in modes:
                         window_recall.setdefault(_key(b), {}).setdefault(m, []).extend(np.concatenate(
                             [keyframe_recall(*read_and_lists(ph[m])) for ph in all_sets[_key(b)]]))
+                        window_hits.setdefault(_key(b), {}).setdefault(m, []).extend(np.concatenate(
+                            [keyframe_hits(*read_and_lists(ph[m])) for ph in all_sets[_key(b)]]))
         if place and queries:
             vocab_ids = ids[::5]
             log(f"place: vocabulary from {len(vocab_ids)} stream frames, {len(queries)} queries")
@@ -233,18 +245,22 @@ def evaluate_recording(frames, config: SelectorConfig, segmenter, modes=("base",
                 m: _mean_dicts([fo[_key(b)][m] for fo in fold_ocr]) for m in modes}, "vs_base": {}}
             # Every mode picks one frame per base-keyframe window, so the sets pair up window by
             # window: the interval says whether a recall gap is more than which frames got read.
-            wr = window_recall.get(_key(b), {})
+            # Recall pairs the windows where both keyframes show words; hits pair every window.
+            wr, wh = window_recall.get(_key(b), {}), window_hits.get(_key(b), {})
             if "base" in wr:
-                base_r = np.asarray(wr["base"])
+                base_r, base_h = np.asarray(wr["base"]), np.asarray(wh["base"])
                 for m in modes:
                     if m != "base" and len(wr[m]) == len(base_r):
                         r = np.asarray(wr[m])
                         ok = ~(np.isnan(r) | np.isnan(base_r))
-                        row["vs_base"][m] = {"mean_recall": paired_difference(r[ok], base_r[ok])}
+                        row["vs_base"][m] = {"mean_recall": paired_difference(r[ok], base_r[ok]),
+                                             "hits": paired_difference(np.asarray(wh[m]), base_h),
+                                             "paired_windows": int(ok.sum())}
             rows.append(row)
         out["ocr"] = {"modes": list(modes), "budgets": rows,
-                      "wordlist": list(words or []) if words_of is None else "per scene",
-                      "words_read": {str(i): read[i] for i in sorted(read)}}
+                      "wordlist": list(words or []) if words_of is None else "per frame",
+                      "reader": {"name": reader.name, "settings": reader.settings},
+                      "words_read": {str(i): read[i] for i in sorted(read) if i in by_id}}
     for label in labels:
         if not fold_hits[label]:
             continue

@@ -8,17 +8,24 @@ drone install: it pulls the GUI ``opencv-python`` beside the drone's headless bu
 rule as MiniNet (``edge-eval-seg``: predict at one input size, compare at image size) and serve as
 a teacher. Its raw output is DB's *shrunk* text kernel; the word region is the kernel's boxes
 expanded by Vatti clipping (``unclip_ratio``), which is what is filled here.
+
+:class:`PPOCRReader` is the whole reader, detection + direction classifier + recognition, as the
+wheel's ``RapidOCR`` pipeline runs them and with its settings, but batched across frames: the
+word crops of many frames share the classifier's and recogniser's batches (sorted by aspect, as
+the wheel sorts them, so one batch pads little). ``edge-replay --eval`` scores keyframes with it
+(a scene-text reader; Tesseract reads crops, not scenes).
 """
 
 from __future__ import annotations
 
 import importlib.util
+import math
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-__all__ = ["PeerUnavailable", "peer_model_path", "PPOCRDetector", "PEER_DET_NAME", "SOFT_SCALE"]
+__all__ = ["PeerUnavailable", "peer_model_path", "PPOCRDetector", "PPOCRReader", "PEER_DET_NAME", "SOFT_SCALE"]
 
 PEER_DET_NAME = "ppocr-det"
 _WHEEL = "rapidocr_onnxruntime"
@@ -125,3 +132,136 @@ class PPOCRDetector:
     def predict(self, image: np.ndarray) -> np.ndarray:
         """The label map (0 background, 1 text) at the image's size, as edge-eval-seg scores it."""
         return self.text_mask(image)
+
+
+def _crop(image: np.ndarray, quad: np.ndarray) -> np.ndarray:
+    """The word quad (tl, tr, br, bl) warped upright to its own size; tall crops turned a quarter
+    (the wheel's get_rotate_crop_image)."""
+    quad = np.asarray(quad, np.float32)
+    w = max(1, int(max(np.linalg.norm(quad[0] - quad[1]), np.linalg.norm(quad[2] - quad[3]))))
+    h = max(1, int(max(np.linalg.norm(quad[0] - quad[3]), np.linalg.norm(quad[1] - quad[2]))))
+    m = cv2.getPerspectiveTransform(quad, np.float32([[0, 0], [w, 0], [w, h], [0, h]]))
+    crop = cv2.warpPerspective(image, m, (w, h), borderMode=cv2.BORDER_REPLICATE, flags=cv2.INTER_CUBIC)
+    return np.rot90(crop) if h / w >= 1.5 else crop
+
+
+def _normalised_strip(crop: np.ndarray, height: int, width: int) -> np.ndarray:
+    """A crop resized to ``height`` (aspect kept, at most ``width``), scaled to [-1, 1], CHW,
+    right-padded with zeros to ``width`` (the wheel's resize_norm_img for cls and rec)."""
+    h, w = crop.shape[:2]
+    rw = min(width, int(math.ceil(height * w / float(h))))
+    x = cv2.resize(crop, (max(1, rw), height)).astype(np.float32).transpose(2, 0, 1) * (2.0 / 255.0) - 1.0
+    out = np.zeros((3, height, width), np.float32)
+    out[:, :, : x.shape[2]] = x
+    return out
+
+
+class PPOCRReader:
+    """PP-OCRv4 mobile det + cls + rec: the words read on whole frames.
+
+    Settings are the wheel's ``config.yaml`` (detector: shorter side to 736, DB thresholds 0.3 /
+    0.5, unclip 1.6; classifier 3×48×192, turned when "180" scores over 0.9; recogniser 3×48×W,
+    W = 48 × the widest crop's aspect in its batch; lines kept when their score is ≥
+    ``text_score`` 0.5). :meth:`read` gives per frame the (text, score, quad) lines; :meth:`words`
+    the normalised words (``edge.evaluation.ocr.normalise_word``) of each frame.
+    """
+
+    name = "ppocr"
+
+    def __init__(self, threads: int = 2, limit_side_len: int = 736, text_score: float = 0.5, batch: int = 16):
+        self.detector = PPOCRDetector(threads=threads, limit_side_len=limit_side_len)
+        try:
+            from rapidocr_onnxruntime.ch_ppocr_det.text_detect import TextDetector
+            from rapidocr_onnxruntime.ch_ppocr_det.utils import DBPostProcess
+            from rapidocr_onnxruntime.ch_ppocr_rec.utils import CTCLabelDecode
+        except ImportError as e:
+            raise PeerUnavailable(f"rapidocr-onnxruntime is installed without its dependencies ({e}): {_INSTALL}") from None
+        st = self.detector.settings
+        # The wheel's own box rule: DB boxes scaled to the image (rounded there), then ordered
+        # clockwise, clipped to the image and dropped when 3 px or thinner (TextDetector).
+        self._post = DBPostProcess(thresh=st["thresh"], box_thresh=st["box_thresh"], max_candidates=1000,
+                                   unclip_ratio=st["unclip_ratio"], score_mode="fast", use_dilation=True)
+        self._filter = TextDetector.filter_tag_det_res.__get__(TextDetector.__new__(TextDetector))
+        from edge.onnx_session import make_session
+
+        self._cls = make_session(peer_model_path("cls"), threads)
+        self._rec = make_session(peer_model_path("rec"), threads)
+        chars = self._rec.get_modelmeta().custom_metadata_map.get("character")
+        if not chars:
+            raise PeerUnavailable(f"PP-OCRv4 recogniser {peer_model_path('rec')} carries no character list")
+        self._decode = CTCLabelDecode(character=chars.splitlines())
+        self.text_score = float(text_score)
+        self.batch = max(1, int(batch))
+        self.settings = {**self.detector.settings, "cls": peer_model_path("cls").name,
+                         "rec": peer_model_path("rec").name, "text_score": self.text_score}
+
+    def read(self, images: list[np.ndarray]) -> list[list[tuple[str, float, np.ndarray]]]:
+        """Per image, the lines read: (text, score, quad in image pixels), score >= text_score."""
+        crops, owner, quads = [], [], []
+        for k, img in enumerate(images):
+            if img.ndim == 2:
+                img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
+            prob = self.detector.probability(img)
+            boxes, _ = self._post(prob[None, None], img.shape[:2])
+            for quad in (self._filter(np.asarray(boxes, np.float32), img.shape[:2]) if len(boxes) else []):
+                crops.append(_crop(img, quad))
+                owner.append(k)
+                quads.append(quad)
+        out: list[list[tuple[str, float, np.ndarray]]] = [[] for _ in images]
+        if not crops:
+            return out
+        crops = self._upright(crops)
+        for k, quad, (text, score) in zip(owner, quads, self._recognise(crops)):
+            if score >= self.text_score and text.strip():
+                out[k].append((text, float(score), quad))
+        return out
+
+    def words(self, images: list[np.ndarray]) -> list[list[str]]:
+        """Per image, the normalised words of its lines (a line can hold several words)."""
+        from edge.evaluation.ocr import normalise_word
+
+        return [[w for line in lines for w in map(normalise_word, line[0].split()) if w] for lines in self.read(images)]
+
+    def _batches(self, crops: list[np.ndarray], bucket_px: int | None = None):
+        """Index batches of at most ``batch`` crops. With ``bucket_px``, each batch holds crops of
+        one padded width (48 × aspect, at least 320, rounded up to ``bucket_px``), the width they
+        are padded to: what a crop reads then depends on that crop alone, never on which frames
+        were read with it (the wheel pads to the widest crop of its batch of six)."""
+        ratios = [c.shape[1] / float(c.shape[0]) for c in crops]
+        if bucket_px is None:
+            keys = [0] * len(crops)
+        else:
+            keys = [self._padded_width(r, bucket_px) for r in ratios]
+        order = sorted(range(len(crops)), key=lambda i: (keys[i], ratios[i]))
+        i = 0
+        while i < len(order):
+            j = i
+            while j < len(order) and j - i < self.batch and keys[order[j]] == keys[order[i]]:
+                j += 1
+            yield [order[k] for k in range(i, j)], keys[order[i]]
+            i = j
+
+    @staticmethod
+    def _padded_width(ratio: float, bucket_px: int) -> int:
+        return int(math.ceil(max(320.0, 48.0 * ratio) / bucket_px) * bucket_px)
+
+    def _upright(self, crops: list[np.ndarray]) -> list[np.ndarray]:
+        crops = list(crops)
+        name = self._cls.get_inputs()[0].name
+        for idx, _ in self._batches(crops):
+            x = np.stack([_normalised_strip(crops[i], 48, 192) for i in idx])
+            prob = self._cls.run(None, {name: x})[0]
+            for i, p in zip(idx, prob):
+                if int(np.argmax(p)) == 1 and p[1] > 0.9:  # label "180"
+                    crops[i] = cv2.rotate(crops[i], cv2.ROTATE_180)
+        return crops
+
+    def _recognise(self, crops: list[np.ndarray]) -> list[tuple[str, float]]:
+        res: list[tuple[str, float]] = [("", 0.0)] * len(crops)
+        name = self._rec.get_inputs()[0].name
+        for idx, width in self._batches(crops, bucket_px=32):
+            x = np.stack([_normalised_strip(crops[i], 48, width) for i in idx])
+            preds = self._rec.run(None, {name: x})[0]
+            for i, (text, score) in zip(idx, self._decode(preds)):
+                res[i] = (text, float(score))
+        return res

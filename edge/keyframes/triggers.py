@@ -11,15 +11,25 @@ Two kinds, usable alone or together (any one firing makes a base keyframe):
   tracked > ``min_tracked`` (0.9 and 15, monocular); c1a = ``max_frames`` (the camera's fps)
   frames since the last keyframe; c1b = ``min_frames`` (0) frames and the local mapper idle,
   which it always is here; c1c holds for stereo/RGB-D only. So the timer never fires on its own:
-  a static, well-tracked view gets no new keyframe. Tracking is lost below ``lost_below`` (30)
-  points, 50 in the ``max_frames`` frames after a relocalisation (ORB-SLAM2's ``Track``); the
-  next frame with enough keypoints becomes the new reference (our relocalisation: a map-less
-  tracker cannot tell a known place from a new one), and no keyframe is inserted in the
-  ``max_frames`` frames after it once there are more than ``max_frames`` keyframes, as in
-  ORB-SLAM2.
+  a static, well-tracked view gets no new keyframe.
+
+  Tracking is lost below ``lost_below`` (30) points, 50 in the ``max_frames`` frames after a
+  relocalisation (ORB-SLAM2's ``Track``). Relocalisation, on that frame and the next ones: ORB
+  descriptors matched against the last keyframe's (ratio 0.75, Hamming ≤ 50, as ORB-SLAM's
+  matcher); with at least ``relocalise_matches`` (50, ORB-SLAM2's inlier minimum) the matched
+  points are tracked on, still counted against the keyframe's reference count, and no keyframe
+  is inserted in the ``max_frames`` frames after it once the map holds more than ``max_frames``
+  keyframes. When the view cannot be relocalised (a cut to an unmapped place), a new map is
+  initialised as ORB-SLAM2's monocular initialiser does it: two consecutive frames, the first
+  with more than ``min_init_features`` (100) keypoints, of which at least as many are tracked
+  into the second; the second is a keyframe (``new_map``). ORB-SLAM3's Atlas starts a new map
+  like this; ORB-SLAM2 would stay lost (or reset a young map) and keyframe nothing more. The
+  first frame with enough keypoints starts the first map at once (``first``).
+
   ``rule="timer"`` is the rule this project used before: a keyframe on c2, *or* every
   ``max_frames`` frames on its own (a fixed-rate floor: a static view still gets one a second),
-  lost at ≤ ``min_tracked`` points, and the relocalised frame a keyframe at once (``reinit``).
+  lost at ≤ ``min_tracked`` points, and the next frame with enough keypoints a keyframe at once
+  (``reinit``), without relocalisation.
 * :class:`PoseTrigger` — COVINS-G's generic front end with ArduPilot's minimum interval:
   translation > ``t_min`` metres or rotation > ``r_min`` radians since the last keyframe, and at
   least ``min_interval_s`` since it.
@@ -58,7 +68,8 @@ class VisualTriggerConfig:
     lost_below: int = 30  # ORB-SLAM2 Track(): fewer inliers than this is lost ("timer": <= min_tracked)
     max_frames: int | None = 25  # ORB-SLAM2 mMaxFrames = camera fps; None: the selector sets it from fps
     min_frames: int = 0  # ORB-SLAM2 mMinFrames (c1b)
-    min_init_features: int = 50  # a frame needs this many keypoints to become a reference
+    min_init_features: int = 100  # a new map needs more keypoints than this (ORB-SLAM2 monocular initialiser)
+    relocalise_matches: int = 50  # ORB matches with the last keyframe that relocalise (ORB-SLAM2: 50 inliers)
     fb_max_error_px: float = 1.0  # forward–backward disagreement that counts as lost (tracking-image px)
     track_level: int = 1  # follow the points on this pyramid level of the tracking image (0 = itself)
     orb_levels: int = 8  # ORB's scale pyramid, as ORB-SLAM2's (detection runs on references only)
@@ -101,14 +112,18 @@ class VisualTrigger:
         self.config = config or VisualTriggerConfig()
         self.config.validate()
         self._orb = cv2.ORB_create(nfeatures=self.config.max_features, fastThreshold=12, nlevels=self.config.orb_levels)
+        self._matcher = cv2.BFMatcher(cv2.NORM_HAMMING)
         self._scale = 2.0 ** self.config.track_level
         self._prev: np.ndarray | None = None  # the previous frame at the tracking level
         self._pts: np.ndarray | None = None  # (N, 1, 2) float32 positions of surviving points (tracking level)
+        self._ref_des: np.ndarray | None = None  # the reference keyframe's ORB descriptors
+        self._init: tuple[np.ndarray, np.ndarray] | None = None  # a new map's first frame (level, points)
         self.ref_count = 0
         self.tracked = 0
         self.frames_since = 0  # frames since the last keyframe
         self.since_reloc: int | None = None  # frames since the last relocalisation (None: none yet)
         self.keyframes = 0
+        self.relocalisations = 0
         self.lost = True
 
     def _level(self, gray: np.ndarray) -> np.ndarray:
@@ -117,37 +132,44 @@ class VisualTrigger:
                               interpolation=cv2.INTER_LINEAR)
         return gray
 
-    def _detect(self, gray: np.ndarray) -> np.ndarray:
-        kps = self._orb.detect(gray, None)
+    def _features(self, gray: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """ORB keypoint positions (N, 1, 2) at the tracking level, and their descriptors."""
+        kps, des = self._orb.detectAndCompute(gray, None)
         if not kps:
-            return np.zeros((0, 1, 2), np.float32)
-        return (np.array([k.pt for k in kps], dtype=np.float32) / self._scale).reshape(-1, 1, 2)
+            return np.zeros((0, 1, 2), np.float32), None
+        return (np.array([k.pt for k in kps], dtype=np.float32) / self._scale).reshape(-1, 1, 2), des
 
-    def reset_reference(self, gray: np.ndarray, pts: np.ndarray | None = None, level: np.ndarray | None = None) -> None:
+    def reset_reference(self, gray: np.ndarray, features: tuple | None = None) -> None:
         """Make ``gray`` (tracking resolution) the reference keyframe."""
-        self._pts = self._detect(gray) if pts is None else pts
+        self._pts, self._ref_des = self._features(gray) if features is None else features
         self.ref_count = len(self._pts)
         self.tracked = self.ref_count
         self.frames_since = 0
-        self.lost = self.ref_count < self.config.min_init_features
-        self._prev = self._level(gray) if level is None else level
+        self.lost = self.ref_count < self._init_features()
+        self._prev = self._level(gray)
 
-    def _track(self, level: np.ndarray) -> None:
-        if self._prev is None or self._pts is None or len(self._pts) == 0:
-            self.tracked = 0
-            self._prev = level
-            return
+    def _init_features(self) -> int:
+        return self.config.min_init_features if self.config.rule == "orb-slam2" else 50
+
+    def _follow(self, prev: np.ndarray, level: np.ndarray, pts: np.ndarray) -> np.ndarray:
+        """The points of ``prev`` found in ``level`` (LK both ways, forward–backward check)."""
+        if len(pts) == 0:
+            return pts
         win = 11 if self.config.track_level == 0 else 9
         lk = dict(winSize=(win, win), maxLevel=max(0, 2 - self.config.track_level), criteria=_LK_CRITERIA)
-        nxt, st, _ = cv2.calcOpticalFlowPyrLK(self._prev, level, self._pts, None, **lk)
-        back, st2, _ = cv2.calcOpticalFlowPyrLK(level, self._prev, nxt, None, **lk)
-        fb = np.linalg.norm((back - self._pts).reshape(-1, 2), axis=1) * self._scale
+        nxt, st, _ = cv2.calcOpticalFlowPyrLK(prev, level, pts, None, **lk)
+        back, st2, _ = cv2.calcOpticalFlowPyrLK(level, prev, nxt, None, **lk)
+        fb = np.linalg.norm((back - pts).reshape(-1, 2), axis=1) * self._scale
         h, w = level.shape
         p = nxt.reshape(-1, 2)
         inside = (p[:, 0] >= 0) & (p[:, 0] < w) & (p[:, 1] >= 0) & (p[:, 1] < h)
         ok = (st.ravel() == 1) & (st2.ravel() == 1) & (fb < self.config.fb_max_error_px) & inside
-        self._pts = nxt[ok]
-        self.tracked = int(ok.sum())
+        return nxt[ok]
+
+    def _track(self, level: np.ndarray) -> None:
+        self._pts = self._follow(self._prev, level, self._pts) if self._pts is not None else np.zeros((0, 1, 2),
+                                                                                                     np.float32)
+        self.tracked = len(self._pts)
         self._prev = level
 
     def update(self, gray: np.ndarray) -> str | None:
@@ -167,15 +189,15 @@ class VisualTrigger:
         if self.since_reloc is not None:
             self.since_reloc += 1
         if self.lost:
-            return self._relocalise(gray, timer)
+            return self._recover(gray)
         level = self._level(gray)
         self._track(level)
         max_frames = cfg.max_frames  # None: no timer and no wait
         after_reloc = max_frames is not None and self.since_reloc is not None and self.since_reloc < max_frames
         lost_below = cfg.min_tracked + 1 if timer else (50 if after_reloc else cfg.lost_below)
         if self.tracked < lost_below:
-            # Lost (a cut, a blur burst, a blank wall): relocalise on this frame if it can be.
-            return self._relocalise(gray, timer)
+            # Lost (a cut, a blur burst, a blank wall): recover on this frame if it can be.
+            return self._recover(gray)
         c2 = cfg.min_tracked < self.tracked < cfg.ref_ratio * self.ref_count
         if timer:
             if c2:
@@ -187,21 +209,44 @@ class VisualTrigger:
         c1b = self.frames_since >= cfg.min_frames  # and the local mapper idle, which it always is here
         return "tracking" if c2 and (c1a or c1b) else None
 
-    def _relocalise(self, gray: np.ndarray, timer: bool) -> str | None:
-        pts = self._detect(gray)
-        if len(pts) >= self.config.min_init_features:
-            frames_since = self.frames_since
-            self.reset_reference(gray, pts)
-            if timer:
-                return "reinit"
-            if self.keyframes == 0:
-                return "first"  # the first frame with enough keypoints starts the map
-            # A relocalised frame is a reference, not a keyframe; the count since the last
-            # keyframe goes on.
-            self.frames_since = frames_since
-            self.since_reloc = 0
-            return None
+    def _recover(self, gray: np.ndarray) -> str | None:
+        """After a loss: relocalise against the last keyframe, else start a new map (the timer
+        rule: re-initialise at once), else stay lost."""
         self.lost = True
+        feats = self._features(gray)
+        pts, des = feats
+        if self.config.rule == "timer":
+            if len(pts) >= self._init_features():
+                self.reset_reference(gray, feats)
+                return "reinit"
+        else:
+            if self.keyframes and des is not None and self._ref_des is not None:
+                pairs = self._matcher.knnMatch(des, self._ref_des, k=2)
+                good = [m[0].queryIdx for m in pairs
+                        if len(m) == 2 and m[0].distance <= 50 and m[0].distance < 0.75 * m[1].distance]
+                if len(good) >= self.config.relocalise_matches:
+                    # Relocalised: the matched points are the keyframe's points found again;
+                    # they are tracked on and counted against the keyframe's reference count.
+                    self._pts = pts[good]
+                    self.tracked = len(good)
+                    self.lost = False
+                    self.since_reloc = 0
+                    self.relocalisations += 1
+                    self._prev = self._level(gray)
+                    return None
+            level = self._level(gray)
+            init, self._init = self._init, None
+            if not self.keyframes and len(pts) > self._init_features():
+                self.reset_reference(gray, feats)
+                return "first"
+            if init is not None and len(self._follow(init[0], level, init[1])) > self._init_features():
+                self.reset_reference(gray, feats)
+                self.since_reloc = None
+                return "new_map"
+            if len(pts) > self._init_features():
+                self._init = (level, pts)
+            self._prev = level
+            return None
         self._prev = self._level(gray)
         return None
 
@@ -269,8 +314,8 @@ class BaseTrigger:
             if reason is None:
                 reason = p
         if reason is not None:
-            # "first"/"reinit" already made this frame the visual reference.
-            if self.visual is not None and v not in ("first", "reinit"):
+            # "first"/"reinit"/"new_map" already made this frame the visual reference.
+            if self.visual is not None and v not in ("first", "reinit", "new_map"):
                 self.visual.reset_reference(gray)
             if self.pose is not None:
                 self.pose.reset_reference(t, pose)

@@ -7,7 +7,9 @@ a recording, as fast as possible or at its native rate (``--realtime``), and wri
 * ``DIR/keyframes/NNNNNN.jpg`` — the selected frames
 * ``DIR/frames.jsonl`` — per-frame raw scores (the timeline's data)
 * ``DIR/report/timeline.png``, ``DIR/report/contact_sheet.jpg``, ``DIR/report.html``
-* ``DIR/summary.json``; with ``--eval``, ``DIR/eval.json`` and the evaluation tables in the report.
+* ``DIR/summary.json``; with ``--eval``, ``DIR/eval.json`` and the evaluation tables in the report,
+  and the words read on each keyframe's base and selected frame (``keyframes_words.jsonl``, the
+  contact sheet, the keyframe table).
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ from edge.keyframes import (
     SelectorConfig,
     VisualTriggerConfig,
 )
+from edge.evaluation.ocr import READERS, normalise_word
 from edge.replay.report import contact_sheet, draw_timeline, write_html
 from edge.replay.source import SourceError, open_recording
 
@@ -62,14 +65,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--limit", type=int, help="stop after this many frames")
     p.add_argument("--jpeg-quality", type=int, default=90)
     p.add_argument("--eval", action="store_true",
-                   help="also evaluate all modes at equal budgets: Tesseract words and ORB place recognition")
+                   help="also evaluate all modes at equal budgets: words read and ORB place recognition")
+    p.add_argument("--reader", choices=READERS,
+                   help="eval: the text reader, ppocr (PP-OCRv4, the [eval] extra; the default when installed) "
+                        "or tesseract")
     p.add_argument("--words", help="word list for text recall, e.g. 'BLACK LIVES MATTER' (or @file)")
+    p.add_argument("--ground-truth", metavar="WORDS.jsonl",
+                   help="eval: the words present in each frame, one {\"frame\": N, \"words\": [...]} line per "
+                        "frame (N: the frame's index in the recording), instead of --words")
+    p.add_argument("--ocr-cache", metavar="FILE",
+                   help="eval: keep the words read per frame in FILE and reuse them on the next run")
     p.add_argument("--budgets", default="100,50,20", help="keyframe budgets in %% of the base count")
     p.add_argument("--query-every", type=int, default=10, help="eval: hold back every N-th frame as a place query")
     p.add_argument("--folds", type=int, default=1,
                    help="eval: repeat with this many disjoint held-back query sets (up to --query-every: "
                         "every frame a query once) and pool them")
-    p.add_argument("--no-ocr", action="store_true", help="eval: skip the Tesseract part")
+    p.add_argument("--no-ocr", action="store_true", help="eval: skip the text part")
     return p
 
 
@@ -119,6 +130,33 @@ def main(argv: list[str] | None = None) -> int:
         words = _words(args.words)
     except (ValueError, OSError) as exc:
         return _fail(f"bad --budgets/--words: {exc}")
+    ground_truth = None
+    if args.ground_truth:
+        from edge.evaluation.sweeps import read_ground_truth
+
+        if words:
+            return _fail("give --words or --ground-truth, not both")
+        try:
+            ground_truth = read_ground_truth(args.ground_truth)
+        except FileNotFoundError:
+            return _fail(f"ground truth not found: {args.ground_truth}")
+        except (ValueError, OSError) as exc:
+            return _fail(f"bad --ground-truth: {exc}")
+    reader = None
+    if args.eval and not args.no_ocr:
+        from edge.evaluation.ocr import OcrError, WordCache, default_reader, make_reader
+
+        name = args.reader or default_reader()
+        if name is None:
+            print("edge-replay: no text reader installed (pip install 'mininet-edge[eval]', or tesseract-ocr): "
+                  "text evaluation skipped", file=sys.stderr)
+        else:
+            try:
+                reader = make_reader(name, threads=args.threads)
+                if args.ocr_cache:
+                    reader = WordCache(args.ocr_cache, reader)
+            except (OcrError, OSError) as exc:
+                return _fail(str(exc))
 
     config = SelectorConfig(
         mode=args.mode, trigger=args.trigger, fps=rec.fps, max_window=args.max_window, border=args.border,
@@ -197,25 +235,34 @@ def main(argv: list[str] | None = None) -> int:
         "frames_with_pose": sum(1 for k in keyframes if k.get("pose")),
     }
     evaluation = None
+    sheet_words = None
     if args.eval:
         from edge.evaluation.experiment import evaluate_recording
-        from edge.evaluation.ocr import tesseract_available
 
-        do_ocr = not args.no_ocr
-        if do_ocr and not tesseract_available():
-            print("edge-replay: tesseract not found (Debian tesseract-ocr): text evaluation skipped", file=sys.stderr)
-            do_ocr = False
+        # positions in the stream (what the selector counts) ↔ the recording's own frame indices
+        words_of = None if ground_truth is None else {p: ground_truth.get(i, []) for p, i in enumerate(source_index)}
+        read: dict[int, list[str]] = {}
         evaluation = evaluate_recording(
-            keep, config, segmenter, budgets=budgets, words=words, query_every=args.query_every, ocr=do_ocr,
-            folds=args.folds,
+            keep, config, segmenter, budgets=budgets, words=words, words_of=words_of,
+            query_every=args.query_every, ocr=reader is not None, reader=reader, read=read, folds=args.folds,
             log=lambda m: print(m, file=sys.stderr),
         )
-        (out / "eval.json").write_text(json.dumps(evaluation, indent=1))
+        if reader is not None:
+            sheet_words = _keyframe_words(keyframes, keep, read, reader, words, words_of)
+            evaluation["keyframes_words"] = sheet_words
+        try:
+            (out / "eval.json").write_text(json.dumps(evaluation, indent=1))
+            if sheet_words is not None:
+                with open(out / "keyframes_words.jsonl", "w") as f:
+                    for rec_ in sheet_words:
+                        f.write(json.dumps(rec_) + "\n")
+        except OSError as exc:
+            return _fail(f"writing the evaluation to {out} failed: {exc} (keyframes.jsonl and JPEGs are complete)")
     try:
         (out / "summary.json").write_text(json.dumps(summary, indent=1))
         draw_timeline(frame_records, keyframes, out / "report" / "timeline.png")
-        contact_sheet(pairs, out / "report" / "contact_sheet.jpg")
-        write_html(out / "report.html", summary, keyframes, evaluation)
+        contact_sheet(pairs, out / "report" / "contact_sheet.jpg", words=sheet_words)
+        write_html(out / "report.html", summary, keyframes, evaluation, words=sheet_words)
     except OSError as exc:
         return _fail(f"writing the report to {out} failed: {exc} (keyframes.jsonl and JPEGs are complete)")
     print(f"{n} frames, {selector.base_count} base keyframes, {selector.selected_count} selected "
@@ -224,6 +271,22 @@ def main(argv: list[str] | None = None) -> int:
     if evaluation:
         _print_eval(evaluation)
     return 0
+
+
+def _keyframe_words(keyframes: list[dict], keep: list, read: dict, reader, words, words_of) -> list[dict]:
+    """Per keyframe of the run, the words read on its base frame and on the selected frame, and
+    which of the words present (``--words`` or the frame's ground truth) each of them read."""
+    todo = sorted({i for k in keyframes for i in (k["base_frame"], k["frame"])} - set(read))
+    for n in range(0, len(todo), 8):
+        chunk = todo[n : n + 8]
+        read.update(zip(chunk, reader.words([keep[i][2] for i in chunk])))
+
+    def side(i):
+        target = sorted({normalise_word(w) for w in ((words or []) if words_of is None else words_of.get(i, []))} - {""})
+        got = read[i]
+        return {"frame": i, "read": got, "present": target, "read_present": sorted(set(target) & set(got))}
+
+    return [{"keyframe": k["frame"], "base": side(k["base_frame"]), "selected": side(k["frame"])} for k in keyframes]
 
 
 def _thumb(img):
@@ -236,11 +299,18 @@ def _thumb(img):
 def _print_eval(ev: dict) -> None:
     modes = ev["modes"]
     if "ocr" in ev:
-        metric = "mean_recall" if ev["ocr"]["wordlist"] else "words_per_keyframe"
-        print(f"text ({metric}):  budget  n  " + "  ".join(f"{m:>8}" for m in modes))
-        for row in ev["ocr"]["budgets"]:
+        ocr = ev["ocr"]
+        metric = "mean_recall" if ocr["wordlist"] else "words_per_keyframe"
+        print(f"text ({metric}, read by {ocr['reader']['name']}):  budget  n  " + "  ".join(f"{m:>8}" for m in modes))
+        for row in ocr["budgets"]:
             print(f"  {row['budget']:>5g}% {row['count']:>5.1f}  " + "  ".join(
                 f"{row['modes'][m][metric]:8.3f}" for m in modes))
+        if any(row.get("vs_base") for row in ocr["budgets"]):
+            print("text recall vs base (paired by window, 95 % bootstrap interval):")
+            for row in ocr["budgets"]:
+                print(f"  {row['budget']:>5g}%  " + "  ".join(
+                    f"{m} {d['mean_recall']['delta']:+.3f} [{d['mean_recall']['lo']:+.3f}, {d['mean_recall']['hi']:+.3f}]"
+                    for m, d in row.get("vs_base", {}).items()))
     for key, label in (("place", "place"), ("place_verified", "place, verified")):
         if key not in ev:
             continue
@@ -253,6 +323,7 @@ def _print_eval(ev: dict) -> None:
             print(f"  {row['budget']:>5g}%  " + "  ".join(
                 f"{m} {d['top1']['delta']:+.2f} [{d['top1']['lo']:+.2f}, {d['top1']['hi']:+.2f}]"
                 + (" worse" if d["top1"]["hi"] < 0 else "") for m, d in row.get("vs_base", {}).items()))
+
 
 if __name__ == "__main__":
     sys.exit(main())

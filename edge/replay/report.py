@@ -82,24 +82,61 @@ def _thumb(img: np.ndarray, width: int) -> np.ndarray:
     return cv2.resize(img, (width, h), interpolation=cv2.INTER_AREA)
 
 
+def _word_lines(side: dict, width: int, scale: float = 0.4) -> list[tuple[str, tuple[int, int, int]]]:
+    """The words one frame read, wrapped to ``width`` px: first the present words it read (green),
+    then those it missed (red, struck as "-WORD"), then other words read (grey)."""
+    present, got = side["present"], set(side["read_present"])
+    tokens = [(w, (0, 140, 0)) for w in present if w in got] + [("-" + w, (0, 0, 200)) for w in present if w not in got]
+    tokens += [(w, (120, 120, 120)) for w in side["read"] if w not in set(present) and len(w) >= 2]
+    head = f"read {len(got)}/{len(present)}" if present else f"read {len(side['read'])}"
+    lines, cur, cur_w = [[(head + ":", (0, 0, 0))]], None, 0
+    cur, cur_w = lines[0], cv2.getTextSize(head + ": ", _FONT, scale, 1)[0][0]
+    for text, colour in tokens:
+        tw = cv2.getTextSize(text + " ", _FONT, scale, 1)[0][0]
+        if cur_w + tw > width and cur:
+            cur, cur_w = [], 0
+            lines.append(cur)
+        cur.append((text, colour))
+        cur_w += tw
+    return lines[:4]  # at most four lines; the full lists are in keyframes_words.jsonl
+
+
+def _draw_words(cell: np.ndarray, lines, x0: int, y0: int, scale: float = 0.4, step: int = 14) -> None:
+    for r, line in enumerate(lines):
+        x = x0
+        for text, colour in line:
+            cv2.putText(cell, text, (x, y0 + r * step), _FONT, scale, colour, 1, cv2.LINE_AA)
+            x += cv2.getTextSize(text + " ", _FONT, scale, 1)[0][0]
+
+
 def contact_sheet(pairs: list[tuple[dict, np.ndarray | None, np.ndarray]], path: Path, thumb_w: int = 240,
-                  columns: int = 2) -> None:
-    """One cell per keyframe: base frame (left) next to the selected frame (right), labelled."""
+                  columns: int = 2, words: list[dict] | None = None) -> None:
+    """One cell per keyframe: base frame (left) next to the selected frame (right), labelled; with
+    ``words`` (per keyframe ``{"base": side, "selected": side}``, see edge-replay's
+    ``keyframes_words.jsonl``) the words each of the two frames read are written under it."""
     if not pairs:
         return
     cells = []
-    for rec, base_img, sel_img in pairs:
+    for n, (rec, base_img, sel_img) in enumerate(pairs):
         sel = _thumb(sel_img, thumb_w)
         base = _thumb(base_img, thumb_w) if base_img is not None else np.full_like(sel, 235)
-        cell = np.full((sel.shape[0] + 22, 2 * thumb_w + 6, 3), 255, np.uint8)
-        cell[22:, :thumb_w] = base
-        cell[22:, thumb_w + 6:] = sel
+        texts = None
+        if words is not None and n < len(words):
+            texts = (_word_lines(words[n]["base"], thumb_w), _word_lines(words[n]["selected"], thumb_w))
+        extra = 0 if texts is None else 6 + 14 * max(len(texts[0]), len(texts[1]))
+        cell = np.full((sel.shape[0] + 22 + extra, 2 * thumb_w + 6, 3), 255, np.uint8)
+        cell[22 : 22 + base.shape[0], :thumb_w] = base
+        cell[22 : 22 + sel.shape[0], thumb_w + 6 :] = sel
         same = rec["frame"] == rec["base_frame"]
         cv2.putText(cell, f"base {rec['base_frame']}", (2, 15), _FONT, 0.45, (80, 80, 80), 1, cv2.LINE_AA)
         label = f"selected {rec['frame']}" + (" (= base)" if same else "")
         if rec.get("sc_semantic"):
             label += f"  sem {rec['sc_semantic']:.0f}"
         cv2.putText(cell, label, (thumb_w + 8, 15), _FONT, 0.45, (0, 100, 230), 1, cv2.LINE_AA)
+        if texts is not None:
+            y0 = 22 + sel.shape[0] + 14
+            _draw_words(cell, texts[0], 2, y0)
+            _draw_words(cell, texts[1], thumb_w + 8, y0)
         cells.append(cell)
     h = max(c.shape[0] for c in cells)
     w = cells[0].shape[1]
@@ -119,8 +156,22 @@ def _write_image(path: Path, img: np.ndarray, quality: int = 90) -> None:
     path.write_bytes(buf.tobytes())
 
 
-def write_html(path: Path, summary: dict, keyframes: list[dict], evaluation: dict | None) -> None:
+def _words_cell(side: dict | None) -> str:
+    if side is None:
+        return "<td></td>"
     esc = html.escape
+    got = set(side["read_present"])
+    parts = [f"<b style='color:#080'>{esc(w)}</b>" for w in side["present"] if w in got]
+    parts += [f"<s style='color:#c00'>{esc(w)}</s>" for w in side["present"] if w not in got]
+    parts += [f"<span style='color:#777'>{esc(w)}</span>" for w in side["read"] if w not in set(side["present"])]
+    head = f"{len(got)}/{len(side['present'])}: " if side["present"] else ""
+    return f"<td>{head}{' '.join(parts)}</td>"
+
+
+def write_html(path: Path, summary: dict, keyframes: list[dict], evaluation: dict | None,
+               words: list[dict] | None = None) -> None:
+    esc = html.escape
+    by_kf = {w["keyframe"]: w for w in words or []}
     rows = "\n".join(
         "<tr>" + "".join(
             f"<td>{esc(str(v))}</td>" for v in (
@@ -129,9 +180,13 @@ def write_html(path: Path, summary: dict, keyframes: list[dict], evaluation: dic
                 "" if k["sc_semantic"] is None else f"{k['sc_semantic']:.1f}",
                 "" if not k.get("pose") else ", ".join(f"{x:.2f}" for x in k["pose"].get("ned", [])),
             )
-        ) + f"<td><img src='keyframes/{k['frame']:06d}.jpg' width='160'></td></tr>"
+        ) + (_words_cell(by_kf.get(k["frame"], {}).get("base")) + _words_cell(by_kf.get(k["frame"], {}).get("selected"))
+             if words is not None else "")
+        + f"<td><img src='keyframes/{k['frame']:06d}.jpg' width='160'></td></tr>"
         for k in keyframes
     )
+    word_heads = ("<th>words read on base (green: present and read, red: present, missed)</th>"
+                  "<th>words read on selected</th>") if words is not None else ""
     ev = ""
     if evaluation:
         ev = "<h2>Evaluation</h2>" + _eval_tables(evaluation) + \
@@ -142,10 +197,11 @@ table{{border-collapse:collapse}}</style></head><body>
 <h1>Keyframes of {esc(Path(summary['source']).name)}</h1>
 <pre>{esc(json.dumps(summary, indent=1))}</pre>
 <h2>Score timeline</h2><img src="report/timeline.png" style="max-width:100%">
-<h2>Base (left) vs selected (right)</h2><img src="report/contact_sheet.jpg" style="max-width:100%">
+<h2>Base (left) vs selected (right){" and the words each read" if words is not None else ""}</h2>
+<img src="report/contact_sheet.jpg" style="max-width:100%">
 {ev}
 <h2>Keyframes</h2><table><tr><th>frame</th><th>t (s)</th><th>base</th><th>trigger</th><th>window</th>
-<th>sc_quality</th><th>sc_semantic</th><th>pose NED (m)</th><th>image</th></tr>
+<th>sc_quality</th><th>sc_semantic</th><th>pose NED (m)</th>{word_heads}<th>image</th></tr>
 {rows}</table></body></html>
 """
     path.write_text(page)
@@ -155,9 +211,11 @@ def _eval_tables(ev: dict) -> str:
     out = []
     if "ocr" in ev:
         ocr = ev["ocr"]
+        reader = ocr.get("reader", {}).get("name", "tesseract")
         head = "<tr><th>budget</th><th>keyframes</th>" + "".join(f"<th>{m}</th>" for m in ocr["modes"]) + "</tr>"
-        for metric, label in (("mean_recall", "mean per-keyframe recall of the word list"),
-                              ("set_recall", "word-list recall over the set"),
+        for metric, label in (("mean_recall", f"mean per-keyframe recall of the words present, read by {reader}"),
+                              ("hits_per_keyframe", "words present and read, per keyframe"),
+                              ("set_recall", "recall over the set (distinct words)"),
                               ("words_per_keyframe", "dictionary-free words read per keyframe")):
             body = "".join(
                 f"<tr><td>{b['budget']}%</td><td>{b['count']:.1f}</td>"
@@ -165,6 +223,16 @@ def _eval_tables(ev: dict) -> str:
                 for b in ocr["budgets"]
             )
             out.append(f"<h3>Text: {label}</h3><table>{head}{body}</table>")
+        others = [m for m in ocr["modes"] if m != "base"]
+        if any(b.get("vs_base") for b in ocr["budgets"]):
+            vhead = "<tr><th>budget</th>" + "".join(f"<th>{m} − base</th>" for m in others) + "</tr>"
+            vbody = "".join(
+                f"<tr><td>{b['budget']}%</td>" + "".join(
+                    "<td>{delta:+.3f} [{lo:+.3f}, {hi:+.3f}]</td>".format(**b["vs_base"][m]["mean_recall"])
+                    if m in b.get("vs_base", {}) else "<td></td>" for m in others) + "</tr>"
+                for b in ocr["budgets"])
+            out.append("<h3>Text: recall difference to base, paired by window (95 % bootstrap interval)</h3>"
+                       f"<table>{vhead}{vbody}</table>")
     for key, label in (("place", "a keyframe bracketing the query in time"),
                        ("place_verified", "a keyframe passing the geometric check")):
         if key not in ev:
