@@ -18,7 +18,7 @@ import threading
 import time
 from typing import Any
 
-from edge.outbox.envelope import NAME_PATTERN
+from edge.outbox.envelope import NAME_PATTERN, valid_name
 from edge.security.secrets import SecretFileError, read_secret
 from edge.token_bucket import TokenBucket
 
@@ -39,7 +39,6 @@ class TokenTable:
     def load(cls, path: str) -> "TokenTable":
         secret = read_secret(path, "ground token")
         tokens: dict[str, bytes] = {}
-        name_re = re.compile(NAME_PATTERN)
         for n, line in enumerate(secret.text().splitlines(), 1):
             line = line.split("#", 1)[0].strip()
             if not line:
@@ -49,10 +48,10 @@ class TokenTable:
             if len(parts) != 2:
                 raise SecretFileError(f"ground token file {secret.source} line {n}: expected 'VEHICLE TOKEN'")
             vehicle, token = parts
-            if not name_re.match(vehicle):
+            if not valid_name(vehicle):
                 raise SecretFileError(f"ground token file {secret.source} line {n}: vehicle {vehicle!r} must "
                                       "be 1-64 of [A-Za-z0-9_.-]")
-            if len(token) < MIN_TOKEN_CHARS or not _TOKEN_CHARS.match(token):
+            if len(token) < MIN_TOKEN_CHARS or not _TOKEN_CHARS.fullmatch(token):
                 raise SecretFileError(f"ground token file {secret.source} line {n}: the token for {vehicle} must "
                                       f"be >= {MIN_TOKEN_CHARS} printable characters without spaces "
                                       "(make one with `edge-keygen token`)")

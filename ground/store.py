@@ -9,29 +9,45 @@ missed the first ack) but stored once. Every envelope header is checked against 
 
 from __future__ import annotations
 
+import collections
+import hashlib
 import json
 import logging
-import re
 import sqlite3
 import threading
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 from edge.durable import is_disk_full, write_atomic
 from edge.outbox import envelope as env_mod
-from edge.outbox.envelope import NAME_PATTERN
 
 from .receiver import HeaderInvalid, check_header
 
-__all__ = ["GroundStore", "GroundDiskFull", "GroundRefused"]
+__all__ = ["GroundStore", "GroundDiskFull", "GroundRefused", "GroundFailed", "Received", "QUARANTINE_DIR"]
 
 log = logging.getLogger(__name__)
 
-_NAME = re.compile(NAME_PATTERN)
+QUARANTINE_DIR = "ground.quarantine"  # messages that failed max_attempts times, kept for a person
+# Names in the store root that are not vehicle folders; a vehicle may not be called these.
+_RESERVED = {"ground.db", "ground.db-wal", "ground.db-shm", QUARANTINE_DIR}
+_MAX_TRACKED = 1000  # failing messages remembered for their attempt count (oldest forgotten first)
 
 
 class GroundDiskFull(OSError):
     pass
+
+
+class GroundFailed(RuntimeError):
+    """Storing failed for a reason that is neither the envelope's nor the disk's (a locked database,
+    a bug): the message is not acked, so the sender tries again."""
+
+
+@dataclass(frozen=True)
+class Received:
+    id: str
+    duplicate: bool
+    quarantined: bool = False  # failed max_attempts times: kept under ground.quarantine/, acked
 
 
 class GroundRefused(ValueError):
@@ -43,8 +59,16 @@ class GroundRefused(ValueError):
 
 
 class GroundStore:
-    def __init__(self, root: str | Path):
+    """``max_attempts``: how often one message (the same bytes) may fail in :meth:`receive` before
+    it is quarantined."""
+
+    def __init__(self, root: str | Path, max_attempts: int = 3):
         self.root = Path(root)
+        self.max_attempts = max_attempts
+        self.failures = 0  # messages whose handling raised something unexpected
+        self.quarantined = 0
+        self._attempts: collections.OrderedDict[str, int] = collections.OrderedDict()
+        self._attempts_lock = threading.Lock()
         self.root.mkdir(parents=True, exist_ok=True)
         self._lock = threading.Lock()
         self._db = sqlite3.connect(self.root / "ground.db", isolation_level=None, check_same_thread=False,
@@ -92,6 +116,56 @@ class GroundStore:
             self.note_refusal(vehicle, 507, str(e))
             raise
 
+    def receive(self, blob: bytes, via: str, vehicle: str | None = None, item_id: str | None = None) -> Received:
+        """:meth:`store` for a receiver: whatever happens, one message cannot stop reception.
+
+        EnvelopeError, GroundRefused and GroundDiskFull pass through (the sender's fault, or the
+        disk's). Anything else is counted and logged and raises GroundFailed (not acked: the sender
+        retries), until the same bytes have failed ``max_attempts`` times: then they are written to
+        ``ground.quarantine/`` and reported as quarantined, so the drone stops resending what the
+        ground cannot take and nothing is lost."""
+        try:
+            env, dup = self.store(blob, via, vehicle=vehicle, item_id=item_id)
+            return Received(env.id, dup)
+        except (env_mod.EnvelopeError, GroundRefused, GroundDiskFull):
+            raise
+        except Exception as e:
+            why = f"{type(e).__name__}: {str(e)[:200]}"
+        key = hashlib.sha256(blob).hexdigest()
+        with self._attempts_lock:
+            self.failures += 1
+            n = self._attempts.pop(key, 0) + 1
+            if n < self.max_attempts:
+                self._attempts[key] = n
+                while len(self._attempts) > _MAX_TRACKED:
+                    self._attempts.popitem(last=False)
+        name = item_id or "unknown"
+        if n < self.max_attempts:
+            log.error("ground %s: storing %s failed (attempt %d of %d): %s; not acked, the sender will retry",
+                      via, name, n, self.max_attempts, why)
+            raise GroundFailed(f"ground: storing {name} failed: {why}")
+        path = self._quarantine(blob, key, via, vehicle, item_id, why)
+        log.error("ground %s: %s failed %d times (%s); kept as %s and acked", via, name, n, why, path)
+        return Received(name, False, quarantined=True)
+
+    def _quarantine(self, blob: bytes, key: str, via: str, vehicle: str | None, item_id: str | None,
+                    why: str) -> Path:
+        qdir = self.root / QUARANTINE_DIR
+        path = qdir / f"{key[:32]}.mnkf"
+        note = json.dumps({"time": time.time(), "via": via, "sender": vehicle, "id": item_id, "error": why,
+                           "sha256": key, "bytes": len(blob)}, indent=1)
+        try:
+            qdir.mkdir(exist_ok=True)
+            write_atomic(path, blob)
+            write_atomic(path.with_suffix(".json"), note)
+        except OSError as e:
+            if is_disk_full(e, self.root):
+                raise GroundDiskFull(e.errno, f"ground: disk full quarantining {item_id} in {qdir}") from None
+            raise GroundFailed(f"ground: cannot quarantine {item_id} in {qdir}: {e.strerror}") from None
+        with self._attempts_lock:
+            self.quarantined += 1
+        return path
+
     def _store(self, blob: bytes, via: str, vehicle: str | None, item_id: str | None) -> tuple[env_mod.Envelope, bool]:
         t = time.time()
         header, _ = env_mod.decode_header(blob)
@@ -116,9 +190,9 @@ class GroundStore:
                 try:
                     vdir.mkdir(exist_ok=True)
                     write_atomic(vdir / f"{env.id}.jpg", env.payload)
-                    write_atomic(vdir / f"{env.id}.json", json.dumps(header, indent=1).encode())
+                    write_atomic(vdir / f"{env.id}.json", json.dumps(header, indent=1, allow_nan=False).encode())
                 except OSError as e:
-                    if is_disk_full(e):
+                    if is_disk_full(e, self.root):
                         raise GroundDiskFull(e.errno, f"ground: disk full storing {env.id} in {vdir}") from None
                     raise
             try:
@@ -134,15 +208,17 @@ class GroundStore:
             except sqlite3.Error as e:
                 if self._db.in_transaction:
                     self._db.execute("ROLLBACK")
-                if is_disk_full(e):
+                if is_disk_full(e, self.root):
                     raise GroundDiskFull(28, f"ground: disk full indexing {env.id}") from None
                 raise
         return env, dup
 
     def _vehicle_dir(self, vehicle: str, item_id: str) -> Path:
         # The schema already refuses separators and dot-names; this is the second lock on the door.
-        if not (_NAME.match(vehicle) and _NAME.match(item_id)):
+        if not (env_mod.valid_name(vehicle) and env_mod.valid_name(item_id)):
             raise env_mod.EnvelopeError(f"envelope: unsafe vehicle/id {vehicle!r}/{item_id!r}")
+        if vehicle in _RESERVED:
+            raise env_mod.EnvelopeError(f"envelope: vehicle name {vehicle!r} is reserved by the ground store")
         root = self.root.resolve()
         vdir = (root / vehicle).resolve()
         if vdir.parent != root or (vdir / f"{item_id}.jpg").resolve().parent != vdir:

@@ -196,6 +196,22 @@ def free_udp_port() -> int:
     return port
 
 
+# -- envelopes as an attacker writes them ------------------------------------------------------
+
+def raw_envelope(header: dict | bytes, payload: bytes = b"\xff\xd8x") -> bytes:
+    """An envelope with a hand-written header (bypasses the encoder's checks, as an attacker would):
+    a dict is completed with valid fields and JSON-encoded; bytes are the header text as is."""
+    import struct
+
+    from edge.outbox import envelope as env_mod
+
+    if isinstance(header, dict):
+        h = {"created": 1.0, "priority": 0.0, "content_type": "image/jpeg", "payload_bytes": len(payload),
+             "payload_sha256": hashlib.sha256(payload).hexdigest(), "meta": {}, **header}
+        header = json.dumps(h).encode()
+    return env_mod.MAGIC + struct.pack(">I", len(header)) + header + payload
+
+
 # -- disks: a size-capped filesystem to fill ---------------------------------------------------
 
 @contextlib.contextmanager

@@ -6,7 +6,6 @@ from __future__ import annotations
 import http.client
 import json
 import ssl
-import struct
 import threading
 import time
 
@@ -21,7 +20,7 @@ from edge.outbox.transports.http import CONTENT_TYPE
 from ground.receiver import RateLimiter, TokenTable
 from edge.security.tls import client_context, server_context
 
-from helpers import ground_db, jpeg
+from helpers import ground_db, jpeg, raw_envelope
 from helpers import FAST, OPENSSL, TestPKI, drain_all, secret_file
 
 TOKENS = {"uav1": "t1-" + "a" * 40, "uav2": "t2-" + "b" * 40}
@@ -52,16 +51,6 @@ def serve(tmp_path):
 
 def envelope(item_id="k1", vehicle="uav1", payload=b"\xff\xd8keyframe", **meta) -> bytes:
     return env_mod.encode(env_mod.Envelope(item_id, vehicle, time.time(), 1.0, payload, meta))
-
-
-def raw_envelope(header: dict, payload: bytes = b"\xff\xd8x") -> bytes:
-    """An envelope with a hand-written header (bypasses the encoder's checks, as an attacker would)."""
-    import hashlib
-
-    h = {"created": 1.0, "priority": 0.0, "content_type": "image/jpeg", "payload_bytes": len(payload),
-         "payload_sha256": hashlib.sha256(payload).hexdigest(), "meta": {}, **header}
-    hb = json.dumps(h).encode()
-    return env_mod.MAGIC + struct.pack(">I", len(hb)) + hb + payload
 
 
 def post(srv, body: bytes, token: str | None = None, ctype: str = CONTENT_TYPE, context=None,

@@ -87,6 +87,9 @@ def test_edge_queue_drain_refuses_a_readable_password_file(tmp_path):
     conf = tmp_path / "q.toml"
     conf.write_text(f'[outbox]\nroot = "{tmp_path / "box"}"\nvehicle = "uav1"\nmin_free_bytes = 0\n'
                     f'[mqtt]\nusername = "uav1"\npassword_file = "{pw}"\n')
+    from edge.outbox import Outbox, OutboxConfig
+
+    Outbox(OutboxConfig(root=str(tmp_path / "box"), min_free_bytes=0)).close()  # edge-queue needs an outbox
     r = run("-m", "edge.outbox.cli", "--config", str(conf), "drain", "--mqtt", "127.0.0.1:1")
     assert r.returncode == 2 and f"chmod 600 {pw}" in r.stderr, r.stderr
 

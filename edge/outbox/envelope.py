@@ -10,17 +10,22 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import struct
 from dataclasses import dataclass, field
 from typing import Any
 
-__all__ = ["MAGIC", "Envelope", "EnvelopeError", "encode", "decode", "decode_header"]
+__all__ = ["MAGIC", "Envelope", "EnvelopeError", "encode", "decode", "decode_header", "valid_name", "NAME_PATTERN",
+           "MAX_DEPTH"]
 
 MAGIC = b"MNKF\x01"
 _LEN = struct.Struct(">I")
 _PREFIX = len(MAGIC) + _LEN.size
 # A header is metadata (pose, scores, ids), never image data: anything bigger is garbage.
 MAX_HEADER_BYTES = 1 << 20
+# The header nests 3 deep (header, meta, a pose list); anything past this is an attack on the
+# parser (5000 levels make json.loads raise RecursionError) or on whatever walks it later.
+MAX_DEPTH = 32
 
 
 class EnvelopeError(ValueError):
@@ -71,16 +76,13 @@ def decode_header(blob: bytes) -> tuple[dict[str, Any], int]:
     (hlen,) = _LEN.unpack_from(blob, len(MAGIC))
     if hlen > MAX_HEADER_BYTES or _PREFIX + hlen > len(blob):
         raise EnvelopeError(f"envelope: truncated or garbage header (length {hlen}, blob {len(blob)} bytes)")
-    try:
-        header = json.loads(blob[_PREFIX : _PREFIX + hlen])
-    except (UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise EnvelopeError(f"envelope: header is not JSON: {e}") from None
+    header = _parse_header(bytes(blob[_PREFIX : _PREFIX + hlen]))
     if not isinstance(header, dict):
         raise EnvelopeError("envelope: header is not a JSON object")
     for key, typ in (("id", str), ("vehicle", str), ("payload_bytes", int), ("payload_sha256", str)):
         if not isinstance(header.get(key), typ):
             raise EnvelopeError(f"envelope: header field {key!r} missing or not {typ.__name__}")
-    if not _valid_name(header["id"]) or not _valid_name(header["vehicle"]):
+    if not valid_name(header["id"]) or not valid_name(header["vehicle"]):
         raise EnvelopeError(f"envelope: id/vehicle must be [A-Za-z0-9_.-]{{1,64}}, got {header['id']!r}/{header['vehicle']!r}")
     off = _PREFIX + hlen
     if len(blob) - off != header["payload_bytes"]:
@@ -88,6 +90,38 @@ def decode_header(blob: bytes) -> tuple[dict[str, Any], int]:
             f"envelope: item {header['id']} payload is {len(blob) - off} bytes, header says {header['payload_bytes']}"
         )
     return header, off
+
+
+def _finite(text: str) -> float:
+    v = float(text)
+    if not math.isfinite(v):  # 1e999 parses to inf
+        raise ValueError(f"number {text[:20]} is out of range")
+    return v
+
+
+def _no_constant(name: str):
+    raise ValueError(f"{name} is not a JSON number")
+
+
+def _parse_header(raw: bytes) -> Any:
+    """Strict JSON: no NaN/Infinity (they would end up in files that are not JSON), at most
+    MAX_DEPTH levels; every failure is an EnvelopeError."""
+    try:
+        header = json.loads(raw, parse_float=_finite, parse_constant=_no_constant)
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise EnvelopeError(f"envelope: header is not JSON: {e}") from None
+    except RecursionError:
+        raise EnvelopeError(f"envelope: header nests deeper than {MAX_DEPTH} levels") from None
+    except ValueError as e:  # a non-finite number, or an integer too long to convert
+        raise EnvelopeError(f"envelope: header is not strict JSON: {e}") from None
+    stack = [(header, 1)]
+    while stack:  # iterative, so the check itself cannot overflow
+        node, depth = stack.pop()
+        if depth > MAX_DEPTH:
+            raise EnvelopeError(f"envelope: header nests deeper than {MAX_DEPTH} levels")
+        children = node.values() if isinstance(node, dict) else node if isinstance(node, list) else ()
+        stack.extend((c, depth + 1) for c in children if isinstance(c, (dict, list)))
+    return header
 
 
 def decode(blob: bytes) -> Envelope:
@@ -109,10 +143,13 @@ def decode(blob: bytes) -> Envelope:
 
 
 # Ids and vehicle names become file and directory names on the ground and MQTT topic levels: no
-# separators, wildcards, not "." or "..". The regular-expression form, for schemas and tools.
+# separators, wildcards, not "." or "..". The regular-expression form, for schemas and tools
+# (in Python, match it with re.fullmatch: "$" also matches before a trailing newline).
 NAME_PATTERN = r"^(?!\.+$)[A-Za-z0-9_.-]{1,64}$"
 
 
-def _valid_name(s: str) -> bool:
-    # Ids and vehicle names end up in file names and MQTT topics: no separators, wildcards or dots-only.
-    return 0 < len(s) <= 64 and s.strip(".") != "" and all(c.isalnum() and c.isascii() or c in "_.-" for c in s)
+def valid_name(s: object) -> bool:
+    """An id or vehicle name that is safe as a file name and an MQTT topic level."""
+    return (isinstance(s, str) and 0 < len(s) <= 64 and s.strip(".") != ""
+            and all(c.isalnum() and c.isascii() or c in "_.-" for c in s))
+

@@ -149,7 +149,7 @@ class Outbox(Index, Recovery, Eviction):
         if not math.isfinite(priority):
             raise ValueError(f"outbox: priority must be finite, got {priority}")
         item_id = item_id or uuid.uuid4().hex
-        if not env_mod._valid_name(item_id):
+        if not env_mod.valid_name(item_id):
             raise ValueError(f"outbox: item id must be 1-64 of [A-Za-z0-9_.-], got {item_id!r}")
         created = time.time()
         blob = env_mod.encode(

@@ -39,7 +39,7 @@ class OutboxConfig:
     def validate(self) -> "OutboxConfig":
         if not str(self.root):
             raise ValueError("outbox.root: must be a directory path")
-        if not env_mod._valid_name(self.vehicle):
+        if not env_mod.valid_name(self.vehicle):
             raise ValueError(f"outbox.vehicle: must be 1-64 of [A-Za-z0-9_.-], got {self.vehicle!r}")
         if not isinstance(self.max_bytes, int) or self.max_bytes <= 0:
             raise ValueError(f"outbox.max_bytes: must be a positive integer, got {self.max_bytes!r}")

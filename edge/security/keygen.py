@@ -14,11 +14,10 @@ from __future__ import annotations
 
 import argparse
 import os
-import re
 import secrets
 import sys
 
-from ..outbox.envelope import NAME_PATTERN
+from ..outbox.envelope import valid_name
 
 
 def _write_new(path: str, data: str) -> None:
@@ -66,7 +65,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"edge-keygen: wrote a MAVLink signing key to {a.file} (mode 0600); set the same key on the "
                   "autopilot, and [mavlink] signing_key_file to this file")
         else:
-            if not re.match(NAME_PATTERN, a.vehicle):
+            if not valid_name(a.vehicle):
                 p.error(f"--vehicle must be 1-64 of [A-Za-z0-9_.-], got {a.vehicle!r}")
             token = secrets.token_urlsafe(32)
             _write_new(a.file, token + "\n")

@@ -4,12 +4,24 @@ errors. Clients always verify the server's certificate and host name against the
 
 from __future__ import annotations
 
+import ipaddress
 import ssl
 from pathlib import Path
 
 from .secrets import SecretFileError, check_secret_file
 
-__all__ = ["TLSConfigError", "client_context", "server_context", "check_public_file"]
+__all__ = ["TLSConfigError", "client_context", "server_context", "check_public_file", "is_loopback"]
+
+
+def is_loopback(host: str) -> bool:
+    """``localhost`` or a loopback address literal: the only peers credentials may reach without TLS.
+    Names are not resolved (a DNS answer is not a reason to send a password in clear)."""
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:
+        return False
 
 
 class TLSConfigError(ValueError):

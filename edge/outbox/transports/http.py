@@ -10,7 +10,6 @@ back the whole link off; they are not the item's fault.
 from __future__ import annotations
 
 import http.client
-import ipaddress
 import json
 import ssl
 from dataclasses import dataclass
@@ -18,7 +17,7 @@ from typing import Any
 from urllib.parse import urlsplit
 
 from ...security.secrets import read_secret
-from ...security.tls import client_context
+from ...security.tls import client_context, is_loopback
 from . import ItemRejected, LinkDown, Transport
 from ..config_dict import from_dict
 
@@ -50,22 +49,13 @@ class HTTPConfig:
             raise ValueError("http.cert_file and http.key_file go together (mutual TLS needs both)")
         if u.scheme == "http" and (self.ca_file or self.cert_file):
             raise ValueError(f"http.ca_file/cert_file need an https:// url, got {self.url!r}")
-        if u.scheme == "http" and self.token_file and not _loopback(u.hostname):
+        if u.scheme == "http" and self.token_file and not is_loopback(u.hostname):
             raise ValueError(f"http.token_file: would send the token in clear to {u.hostname}; use an https:// url")
         return self
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "HTTPConfig":
         return from_dict(cls, "http", d)
-
-
-def _loopback(host: str) -> bool:
-    if host == "localhost":
-        return True
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return False
 
 
 class HTTPTransport(Transport):

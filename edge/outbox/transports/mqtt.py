@@ -12,7 +12,8 @@ keeps acks for a drone that is offline and keyframes for a ground station that i
 Security (docs/security.md): ``ca_file`` turns TLS on (the broker's certificate and host name are
 verified against it), ``cert_file``/``key_file`` add a client certificate, ``username`` with
 ``password_file`` log in; the password is read from its file (which must be chmod 600) and never
-appears in the config object, logs or status. The broker's ACL should let vehicle ``<v>`` write
+appears in the config object, logs or status. A login without TLS is refused unless the broker is
+on loopback: it would cross the network in clear. The broker's ACL should let vehicle ``<v>`` write
 only ``<p>/<v>/keyframes/+`` and read only ``<p>/<v>/keyframes/+/ack``.
 """
 
@@ -27,7 +28,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from ...security.secrets import Secret, read_secret
-from ...security.tls import client_context
+from ...security.tls import client_context, is_loopback
 from .. import envelope as env_mod
 from . import LinkDown, Transport
 from ..config_dict import from_dict
@@ -58,7 +59,7 @@ class MQTTConfig:
             raise ValueError("mqtt.host: must be a host name or address")
         if not isinstance(self.port, int) or not 0 < self.port < 65536:
             raise ValueError(f"mqtt.port: must be 1..65535, got {self.port!r}")
-        if self.vehicle is not None and not env_mod._valid_name(self.vehicle):
+        if self.vehicle is not None and not env_mod.valid_name(self.vehicle):
             raise ValueError(f"mqtt.vehicle: must be 1-64 of [A-Za-z0-9_.-], got {self.vehicle!r}")
         if not self.topic_prefix or any(c in self.topic_prefix for c in "+#"):
             raise ValueError(f"mqtt.topic_prefix: must be non-empty without wildcards, got {self.topic_prefix!r}")
@@ -69,7 +70,7 @@ class MQTTConfig:
         if not self.keepalive_s > 0:
             raise ValueError(f"mqtt.keepalive_s: must be > 0, got {self.keepalive_s!r}")
         MQTTSecurity.check_keys(self.ca_file, self.cert_file, self.key_file, self.username, self.password_file,
-                                "mqtt")
+                                "mqtt", host=self.host)
         return self
 
     @classmethod
@@ -106,8 +107,9 @@ class MQTTSecurity:
     ValueError naming the file, so a misconfigured uplink or ground refuses to start."""
 
     def __init__(self, ca_file: str | None = None, cert_file: str | None = None, key_file: str | None = None,
-                 username: str | None = None, password_file: str | None = None, who: str = "mqtt"):
-        self.check_keys(ca_file, cert_file, key_file, username, password_file, who)
+                 username: str | None = None, password_file: str | None = None, who: str = "mqtt",
+                 host: str | None = None, tls_option: str | None = None):
+        self.check_keys(ca_file, cert_file, key_file, username, password_file, who, host, tls_option)
         self.tls: ssl.SSLContext | None = (client_context(ca_file, cert_file, key_file, who=who)
                                            if ca_file is not None else None)
         self.username = username
@@ -115,7 +117,10 @@ class MQTTSecurity:
                                         if password_file is not None else None)
 
     @staticmethod
-    def check_keys(ca_file, cert_file, key_file, username, password_file, who: str) -> None:
+    def check_keys(ca_file, cert_file, key_file, username, password_file, who: str, host: str | None = None,
+                   tls_option: str | None = None) -> None:
+        """``host``: the broker; a login to anything but loopback needs TLS (``tls_option`` names the
+        setting that turns it on, default ``<who>.ca_file``)."""
         for name, v in (("ca_file", ca_file), ("cert_file", cert_file), ("key_file", key_file),
                         ("username", username), ("password_file", password_file)):
             if v is not None and (not isinstance(v, str) or not v):
@@ -126,6 +131,9 @@ class MQTTSecurity:
             raise ValueError(f"{who}.cert_file needs {who}.ca_file (a client certificate only travels over TLS)")
         if password_file is not None and username is None:
             raise ValueError(f"{who}.password_file needs {who}.username")
+        if username is not None and ca_file is None and host is not None and not is_loopback(host):
+            raise ValueError(f"{who}.username: without TLS the login would cross the network to {host} in clear;"
+                             f" turn TLS on ({tls_option or who + '.ca_file'}) or use a broker on loopback")
 
     def apply(self, client) -> None:
         if self.tls is not None:
@@ -168,7 +176,7 @@ class MQTTTransport(Transport):
         self._client = None
         self._connected = threading.Event()
         c = self.config
-        self.security = MQTTSecurity(c.ca_file, c.cert_file, c.key_file, c.username, c.password_file)
+        self.security = MQTTSecurity(c.ca_file, c.cert_file, c.key_file, c.username, c.password_file, host=c.host)
         self.refused = ""  # why the broker or TLS turned us away last time (never holds the password)
 
     def describe(self) -> str:
