@@ -149,7 +149,7 @@ def test_orb_slam2_rule_relocalises_without_a_keyframe_and_waits_max_frames():
 
 
 def test_visual_trigger_config_is_checked():
-    with pytest.raises(ValueError, match="visual rule"):
+    with pytest.raises(ValueError, match="visual_rule must be one of orb-slam2, timer"):
         VisualTrigger(VisualTriggerConfig(rule="every-second"))
     with pytest.raises(ValueError, match="track_level"):
         VisualTrigger(VisualTriggerConfig(track_level=5))

@@ -98,6 +98,8 @@ class SelectionSection:
     # false = the paper's candidate window as written (docs/keyframes.md, "New content only")
     new_content_only: bool = key(_SELECTOR.new_content_only, types=(bool,))
     brightness: str = key(_SELECTOR.brightness, types=(str,))  # docs/keyframes.md, "Scores"
+    # the visual trigger: "orb-slam2" (NeedNewKeyFrame) or "timer" (also every fps frames); docs/keyframes.md
+    visual_rule: str = key(_SELECTOR.visual.rule, types=(str,))
     t_min: float = key(_SELECTOR.pose.t_min, types=_NUMBER)
     r_min: float = key(_SELECTOR.pose.r_min, types=_NUMBER)
     min_interval_s: float = key(_SELECTOR.pose.min_interval_s, types=_NUMBER)
@@ -105,7 +107,7 @@ class SelectionSection:
     def selector_config(self, camera_fps: float = 0.0) -> SelectorConfig:
         return SelectorConfig(
             mode=self.mode, trigger=self.trigger, fps=self.fps or camera_fps or 25.0,
-            visual=VisualTriggerConfig(max_frames=None),
+            visual=VisualTriggerConfig(rule=self.visual_rule, max_frames=None),
             pose=PoseTriggerConfig(t_min=self.t_min, r_min=self.r_min, min_interval_s=self.min_interval_s),
             visual_fallback=True, max_window=self.max_window, track_width=self.track_width,
             new_content_only=self.new_content_only, brightness=self.brightness,

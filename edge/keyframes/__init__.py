@@ -5,10 +5,11 @@ Entry point: :class:`KeyframeSelector` (streaming, one frame at a time), used by
 """
 
 from edge.keyframes.quality import BRIGHTNESS_SCORES, DEFAULT_BRIGHTNESS, normalise_in_window, quality_raw
-from edge.keyframes.selector import MODES, STAGES, Keyframe, KeyframeSelector, SelectorConfig
+from edge.keyframes.selector import BASE_TRIGGER_STAGES, MODES, STAGES, Keyframe, KeyframeSelector, SelectorConfig
 from edge.keyframes.semantic import semantic_scores
 from edge.keyframes.triggers import (
     TRIGGERS,
+    VISUAL_RULES,
     BaseTrigger,
     PoseTrigger,
     PoseTriggerConfig,
@@ -18,11 +19,13 @@ from edge.keyframes.triggers import (
 from edge.keyframes.window import Window, candidate_window
 
 __all__ = [
+    "BASE_TRIGGER_STAGES",
     "BRIGHTNESS_SCORES",
     "DEFAULT_BRIGHTNESS",
     "MODES",
     "STAGES",
     "TRIGGERS",
+    "VISUAL_RULES",
     "Keyframe",
     "KeyframeSelector",
     "SelectorConfig",

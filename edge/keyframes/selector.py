@@ -130,6 +130,7 @@ class SelectorConfig:
             raise ValueError(f"border must be in [0, 0.5), got {self.border!r}")
         if self.brightness not in BRIGHTNESS_SCORES:
             raise ValueError(f"brightness must be one of {', '.join(BRIGHTNESS_SCORES)}, got {self.brightness!r}")
+        self.visual.validate()
         self.pose.validate()
 
 

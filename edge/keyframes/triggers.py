@@ -76,7 +76,7 @@ class VisualTriggerConfig:
 
     def validate(self) -> None:
         if self.rule not in VISUAL_RULES:
-            raise ValueError(f"visual rule must be one of {', '.join(VISUAL_RULES)}, got {self.rule!r}")
+            raise ValueError(f"visual_rule must be one of {', '.join(VISUAL_RULES)}, got {self.rule!r}")
         if not 0 < self.ref_ratio <= 1:
             raise ValueError(f"ref_ratio must be in (0, 1], got {self.ref_ratio!r}")
         if self.max_frames is not None and self.max_frames < 1:

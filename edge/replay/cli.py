@@ -24,6 +24,7 @@ import cv2
 
 from edge.keyframes import (
     BRIGHTNESS_SCORES,
+    VISUAL_RULES,
     DEFAULT_BRIGHTNESS,
     MODES,
     KeyframeSelector,
@@ -49,6 +50,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mode", choices=MODES, default="full")
     p.add_argument("--trigger", choices=("visual", "pose", "both"), default="visual",
                    help="base keyframe trigger (pose needs --tlog)")
+    p.add_argument("--rule", choices=VISUAL_RULES, default="orb-slam2",
+                   help="visual trigger: orb-slam2 (ORB-SLAM2's NeedNewKeyFrame, the default) or timer (also a "
+                        "keyframe every fps frames while tracking holds)")
     p.add_argument("--t-min", type=float, default=0.15, help="pose trigger: metres since the last keyframe")
     p.add_argument("--r-min", type=float, default=0.15, help="pose trigger: radians since the last keyframe")
     p.add_argument("--fps", type=float, help="frame rate (default: the video's, EuRoC's stamps, or 25)")
@@ -160,7 +164,8 @@ def main(argv: list[str] | None = None) -> int:
 
     config = SelectorConfig(
         mode=args.mode, trigger=args.trigger, fps=rec.fps, max_window=args.max_window, border=args.border,
-        visual=VisualTriggerConfig(max_frames=None), pose=PoseTriggerConfig(t_min=args.t_min, r_min=args.r_min),
+        visual=VisualTriggerConfig(rule=args.rule, max_frames=None),
+        pose=PoseTriggerConfig(t_min=args.t_min, r_min=args.r_min),
         new_content_only=not args.paper_window, brightness=args.brightness,
     )
     out = Path(args.out)
@@ -219,7 +224,7 @@ def main(argv: list[str] | None = None) -> int:
 
     summary = {
         "source": str(args.source), "kind": rec.kind, "fps": rec.fps, "frames": n, "skipped_frames": rec.skipped,
-        "mode": args.mode, "trigger": args.trigger, "base_keyframes": selector.base_count,
+        "mode": args.mode, "trigger": args.trigger, "visual_rule": args.rule, "base_keyframes": selector.base_count,
         "selected_keyframes": selector.selected_count,
         "selected_differs_from_base": sum(1 for k in keyframes if k["frame"] != k["base_frame"]),
         "model": None if segmenter is None else {
