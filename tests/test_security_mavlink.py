@@ -279,3 +279,122 @@ threads = 1
     assert s["telemetry"]["autopilot"] == [1, 1], s
     assert "mavlink: signing on" in log and "ignored" in log and "unsigned" in log, log
     assert heartbeats and heartbeats[0].get_signed()
+
+
+# -- replays after a restart (issue 19): the signing state survives in the state directory ----
+
+def _run_link(port: int, state_file, packets: list[bytes]) -> tuple[list[str], MavlinkSigning]:
+    """One daemon lifetime of the link: start, hear ``packets`` (sent as an attacker would, raw
+    over UDP), stop and save as the daemon's shutdown does. -> (what the handlers saw, signing)."""
+    signing = MavlinkSigning(KEY, require=True, state_file=str(state_file) if state_file else None)
+    link = MavlinkLink(f"udpin:127.0.0.1:{port}", on_open=[signing.setup])
+    got = Collector(link)
+    link.add_handler("*", signing.save_if_due)
+    link.start()
+    try:
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            for p in packets:
+                s.sendto(p, ("127.0.0.1", port))
+                time.sleep(0.02)
+        time.sleep(0.3)
+    finally:
+        link.stop()
+        signing.save()
+    return got.from_(1), signing
+
+
+def test_signed_packets_replayed_after_a_restart_are_ignored(tmp_path):
+    state = tmp_path / "mavlink-signing.json"
+    now = _now_ts()
+    # The autopilot's genuine packets, 50 s and 5 s old and current; an attacker on the radio records them.
+    recorded = [_signed_heartbeat(KEY, now - 50 * 100_000), _signed_heartbeat(KEY, now - 5 * 100_000),
+                _signed_heartbeat(KEY, now)]
+    heard, _ = _run_link(free_udp_port(), state, recorded)
+    assert heard == ["HEARTBEAT"] * 3
+    assert oct(os.stat(state).st_mode & 0o777) == "0o600"
+    # The daemon restarts; the attacker replays what it recorded; the autopilot goes on signing.
+    heard, signing = _run_link(free_udp_port(), state, recorded + [_signed_heartbeat(KEY, _now_ts() + 10)])
+    assert heard == ["HEARTBEAT"]  # only the new one
+    assert signing.restored_streams == 1 and signing.stats()["ignored"] == 3
+    # What it was before: a restart forgot the stream, and both old packets got in again.
+    heard, _ = _run_link(free_udp_port(), None, recorded[:2])
+    assert heard == ["HEARTBEAT"] * 2
+
+
+def test_a_corrupt_signing_state_is_one_warning_and_a_fresh_start(tmp_path, caplog):
+    state = tmp_path / "mavlink-signing.json"
+    state.write_text('{"version": 1, "timestamp": "x"')
+    heard, signing = _run_link(free_udp_port(), state, [_signed_heartbeat(KEY, _now_ts())])
+    assert heard == ["HEARTBEAT"] and signing.restored_streams == 0
+    assert "signing state" in caplog.text and "unusable" in caplog.text
+    import json
+
+    assert json.loads(state.read_text())["streams"]  # rewritten whole at the next save
+
+
+@pytest.mark.slow
+def test_daemon_restart_refuses_replays_of_the_last_run(tmp_path):
+    """edge-daemon twice on one state directory (SIGTERM between, as `systemctl restart` does);
+    replays of packets it heard in its first run count as BAD_DATA in its second."""
+    import json
+    import signal
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    repo = Path(__file__).resolve().parents[1]
+    key = secret_file(tmp_path / "mavlink-key", KEY.hex() + "\n")
+    model = tmp_path / "model.onnx"
+    model.write_bytes(b"unused in base mode")
+    port = free_udp_port()
+    status_file = tmp_path / "status.json"
+    conf = tmp_path / "daemon.toml"
+    conf.write_text(f"""
+[camera]
+loop = true
+[model]
+path = "{model}"
+[selection]
+mode = "base"
+[mavlink]
+connection = "udpin:127.0.0.1:{port}"
+signing_key_file = "{key}"
+[outbox]
+root = "{tmp_path / 'state' / 'outbox'}"
+[service]
+status_file = "{status_file}"
+threads = 1
+""")
+
+    def status() -> dict:
+        try:
+            return json.loads(status_file.read_text())
+        except (FileNotFoundError, json.JSONDecodeError):
+            return {}
+
+    def run_daemon(packets: list[bytes]) -> int:
+        """-> BAD_DATA counted while ``packets`` were sent (then the daemon is stopped)."""
+        status_file.unlink(missing_ok=True)
+        log = open(tmp_path / "daemon.log", "a")
+        proc = subprocess.Popen([sys.executable, "-m", "edge.daemon", "-c", str(conf)], cwd=repo, stdout=log,
+                                stderr=subprocess.STDOUT)
+        try:
+            assert wait_for(lambda: status().get("state") == "running" or proc.poll() is not None, 60)
+            assert proc.poll() is None, (tmp_path / "daemon.log").read_text()
+            before = status()["telemetry"]["bad_data"]
+            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+                for p in packets:
+                    s.sendto(p, ("127.0.0.1", port))
+                    time.sleep(0.05)
+            time.sleep(1.5)  # two status periods
+            return status()["telemetry"]["bad_data"] - before
+        finally:
+            proc.send_signal(signal.SIGTERM)
+            proc.wait(30)
+            log.close()
+
+    now = _now_ts()
+    recorded = [_signed_heartbeat(KEY, now - 50 * 100_000), _signed_heartbeat(KEY, now - 5 * 100_000)]
+    assert run_daemon(recorded) == 0  # genuine the first time
+    assert run_daemon(recorded) == 2, (tmp_path / "daemon.log").read_text()  # replays after the restart
+    assert (tmp_path / "state" / "mavlink-signing.json").is_file()  # in the state directory

@@ -225,6 +225,8 @@ def open_mavlink(cfg: DaemonConfig, camera: Camera, healthy: Callable[[], bool],
     except (MavlinkError, ValueError) as e:
         captures.close()
         raise DaemonError(str(e)) from None
+    if signing:  # the timestamps survive a restart: saved while messages arrive, and at shutdown
+        link.add_handler("*", signing.save_if_due)
     pb = PoseBuffer(maxlen=4096, max_gap_s=1.0)
     telemetry = Telemetry(link, rates_hz=m.rates, timesync_hz=m.timesync_hz, timeout_s=m.telemetry_timeout_s,
                           timesync=TimesyncFilter(max_rtt_ns=int(m.timesync_max_rtt_ms * 1e6)))

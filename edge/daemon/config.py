@@ -146,6 +146,9 @@ class MavlinkSection:
     signing_allow_unsigned: list = key(types=(list,), factory=lambda: ["RADIO_STATUS"], check=_message_names,
                                        means="a list of message names")
     signing_link_id: int = key(0, types=(int,), check=lambda v: 0 <= v <= 255, means="in 0..255")
+    # Where the signing timestamps survive a restart; "" = mavlink-signing.json in the state
+    # directory ($STATE_DIRECTORY under systemd, else the directory holding [outbox] root).
+    signing_state_file: str = key("", types=(str,))
     # The camera (edge.mavlink.camera_component, docs/daemon.md "Camera component"):
     # capture_log "" = captures.db in the state directory (beside the outbox's directory);
     # file_url "" = the item's URL on the HTTP ground receiver, else mininet-edge://{vehicle}/{id}.
@@ -253,7 +256,19 @@ def parse_config(data: dict, source: str = "<dict>") -> DaemonConfig:
         outbox = OutboxConfig.from_dict({"root": DaemonConfig().outbox.root, **raw["outbox"]})
     except (TypeError, ValueError) as e:
         raise ConfigError(f"{source}: [outbox] {e}") from None
+    if not sec["mavlink"].signing_state_file:
+        sec["mavlink"] = replace(sec["mavlink"], signing_state_file=str(state_directory(outbox) / SIGNING_STATE_NAME))
     return DaemonConfig(**sec, outbox=outbox, uplink=_parse_uplink(raw["uplink"], source), source=source)
+
+
+SIGNING_STATE_NAME = "mavlink-signing.json"
+
+
+def state_directory(outbox: OutboxConfig) -> Path:
+    """The daemon's state directory: systemd's StateDirectory= ($STATE_DIRECTORY), else the
+    directory that holds the outbox (/var/lib/mininet-edge by default)."""
+    env = os.environ.get("STATE_DIRECTORY", "").split(":")[0]
+    return Path(env) if env else Path(os.path.abspath(outbox.root)).parent
 
 
 def _check_camera(c: CameraSection, source: str) -> None:
@@ -335,6 +350,12 @@ def preflight(cfg: DaemonConfig) -> None:
             MavlinkSigning.from_config(cfg.mavlink)
         except ValueError as e:
             raise ConfigError(f"{source}: [mavlink] signing_key_file: {e}") from None
+        state_dir = Path(cfg.mavlink.signing_state_file).parent
+        existing = next(p for p in (state_dir, *state_dir.parents) if p.exists())
+        if not (existing.is_dir() and os.access(existing, os.W_OK)):
+            # Without it every restart forgets the timestamps: replays of the last minute get in.
+            raise ConfigError(f"{source}: [mavlink] signing_state_file: cannot write in {state_dir} ({existing}"
+                              " is not a writable directory); the signing timestamps must survive a restart")
     if cfg.uplink.transport:
         from edge.outbox.transports import make_transport
 

@@ -318,6 +318,8 @@ class Daemon:
         self._publish_status()
         if self.mavlink is not None:
             self.mavlink.link.stop()
+            if self.mavlink.signing:
+                self.mavlink.signing.save()  # after the last message: a replay of any of them is refused
             self.mavlink.camera_component.log.close()
         if self.outbox is not None and not unfinished:
             self.outbox.close()
