@@ -160,7 +160,9 @@ class Camera(Worker):
     def blocking_handoff(self) -> bool:
         return self.kind == "file" and self.rate == "fast"
 
-    def _check_exists(self) -> None:
+    def check_exists(self) -> None:
+        """Raise CameraError when the source cannot be there (no device, no permission, no file, no
+        GStreamer); opens nothing (the pre-flight calls it)."""
         if self.kind == "v4l2":
             path = f"/dev/video{self.source}" if isinstance(self.source, int) else self.source
             if not os.path.exists(path):
@@ -201,7 +203,7 @@ class Camera(Worker):
 
     def open(self) -> None:
         """Open the source now; raises :class:`CameraError` with a one-line reason."""
-        self._check_exists()
+        self.check_exists()
         self._cap = self._open_capture()
         self.stats.connected = True
 
@@ -279,7 +281,7 @@ class Camera(Worker):
             if self._stop.wait(delay):
                 return False
             try:
-                self._check_exists()
+                self.check_exists()
                 self._cap = self._open_capture()
             except CameraError as e:
                 self.stats.read_failures += 1

@@ -93,7 +93,9 @@ def test_config_errors_are_one_line_and_name_the_key(tmp_path, text, message):
 
 @pytest.mark.parametrize("text, message", [
     ("[model]\npath = '{tmp}/nope.onnx'\n", "nope.onnx does not exist"),
-    ("[camera]\nsource = '{tmp}/nope.mp4'\n", "[camera] source {tmp}/nope.mp4 does not exist"),
+    ("[camera]\nsource = '{tmp}/nope.mp4'\n", "[camera] source: camera: video file {tmp}/nope.mp4 does not exist"),
+    ("[camera]\nsource = '/dev/video9'\n", "[camera] source: camera: V4L2 device /dev/video9 does not exist"),
+    ("[camera]\nsource = 9\n", "V4L2 device /dev/video9 does not exist"),
     ("[service]\ncpus = [999]\n", "cpus [999] do not exist"),
     ("[service]\nprofile = 'no-such-board'\n", "[service] profile: unknown target 'no-such-board'"),
 ])
@@ -119,6 +121,29 @@ def test_check_config_cli(tmp_path, model_path):
     r = subprocess.run([sys.executable, "-m", "edge.daemon", "--check-config", "-c", str(bad)],
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 1 and r.stderr.count("\n") == 1 and "buffer must be an integer" in r.stderr
+
+
+@pytest.mark.slow
+def test_check_config_opens_the_model_with_onnx_runtime(tmp_path):
+    """--check-config loads the model as the daemon will: random bytes, a model without the class the
+    config names, or one whose input is not the contract's NCHW/float32 image are one line, exit 1."""
+    from helpers import make_red_text_model, model_metadata
+
+    good = make_red_text_model(tmp_path / "good.onnx")
+    junk = tmp_path / "junk.onnx"
+    junk.write_bytes(os.urandom(4096))
+    nhwc = make_red_text_model(tmp_path / "nhwc.onnx", metadata={**model_metadata(128, 64), "input_layout": "NHWC"})
+    cases = [(good, "text", 0, "OK"), (junk, "text", 1, "[model] path: cannot load model"),
+             (good, "sign", 1, "has no class 'sign'"), (nhwc, "text", 1, "is not NCHW/float32")]
+    for model, cls, rc, says in cases:
+        conf = _write(tmp_path, f"[model]\npath = '{model}'\ntarget_class = '{cls}'\n"
+                                f"[outbox]\nroot = '{tmp_path / 'ob'}'\n")
+        r = subprocess.run([sys.executable, "-m", "edge.daemon", "--check-config", "-c", str(conf)],
+                           capture_output=True, text=True, timeout=60, cwd=REPO)
+        out = r.stdout if rc == 0 else r.stderr
+        assert r.returncode == rc and says in out, (model, r.stdout, r.stderr)
+        if rc:
+            assert r.stderr.count("\n") == 1
 
 
 # -- sd_notify and logs ------------------------------------------------------------------------

@@ -15,7 +15,7 @@ from edge.outbox import make_transport
 from edge.security import Secret, SecretFileError, read_secret, resolve_secret_path
 from edge.security.mavlink_signing import load_signing_key
 
-from helpers import secret_file
+from helpers import make_red_text_model, secret_file
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -95,8 +95,7 @@ def test_edge_queue_drain_refuses_a_readable_password_file(tmp_path):
 
 
 def _daemon_config(tmp_path, mavlink: str = "", uplink: str = "") -> Path:
-    model = tmp_path / "model.onnx"
-    model.write_bytes(b"not loaded by --check-config")
+    model = make_red_text_model(tmp_path / "model.onnx")  # --check-config loads it
     conf = tmp_path / "daemon.toml"
     conf.write_text(f'[model]\npath = "{model}"\n[outbox]\nroot = "{tmp_path / "box"}"\n'
                     f'[mavlink]\n{mavlink}\n[uplink]\n{uplink}\n')

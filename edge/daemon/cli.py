@@ -64,7 +64,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         cfg = load_config(a.config)
         if a.command != "status":  # `status` reads the status file only: no model, device or secret
-            preflight(cfg)
+            preflight(cfg, open_model=a.check_config)
     except ConfigError as e:
         print(f"edge-daemon: {e}", file=sys.stderr)
         return 1

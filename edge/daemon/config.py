@@ -9,8 +9,10 @@ Two steps, as mavlink-router does it:
   choices and the rules between keys, with no file, device or secret touched. Unknown sections
   and keys, wrong types and out-of-range values are :class:`ConfigError`, one line naming the
   file, section and key (and the valid choices). ``edge-daemon status`` needs only this.
-* :func:`preflight` touches what the daemon will use: the model file, a camera file, secret
-  files (signing key, transport passwords and tokens), the target profile, the CPUs.
+* :func:`preflight` touches what the daemon will use: the model file, the camera device or file,
+  secret files (signing key, transport passwords and tokens), the signing state directory, the
+  target profile, the CPUs; with ``open_model`` (``--check-config``) it also opens the model with
+  ONNX Runtime and checks its input contract, as the daemon's start will.
 
 Each section's keys are declared once, as dataclass fields with their accepted TOML types and
 check (:func:`key`). ``[selection]`` takes its defaults and its rules from the selector's own
@@ -329,20 +331,22 @@ def _parse_uplink(raw: dict, source: str) -> UplinkSection:
     return UplinkSection(transport=transport, settings=settings, config=config, radio=radio_config)
 
 
-def preflight(cfg: DaemonConfig) -> None:
-    """What the daemon will touch, checked before it starts: model and camera files, secret files
+def preflight(cfg: DaemonConfig, open_model: bool = False) -> None:
+    """What the daemon will touch, checked before it starts: model and camera, secret files
     (signing key, the transport's password/token/key, readable by us only), the target profile
-    and the CPUs. Raises ConfigError naming the file, section and key."""
+    and the CPUs; ``open_model``: load the model as the daemon will (``--check-config``). Raises
+    ConfigError naming the file, section and key."""
     source = cfg.source
     model = Path(cfg.model.path)
     if not model.is_file():
         raise ConfigError(f"{source}: [model] path {model} does not exist (export one with "
                           "`edge-export CHECKPOINT -o DIR` and point path at the .onnx file)")
-    from edge.camera import classify_source
+    from edge.camera import Camera, CameraError
 
-    kind, _ = classify_source(cfg.camera.source)
-    if kind == "file" and not Path(str(cfg.camera.source)).is_file():
-        raise ConfigError(f"{source}: [camera] source {cfg.camera.source} does not exist")
+    try:  # a V4L2 device that is missing or not ours, a video file that is not there
+        Camera(cfg.camera.source, rate=cfg.camera.rate).check_exists()
+    except CameraError as e:
+        raise ConfigError(f"{source}: [camera] source: {e}") from None
     if cfg.mavlink.signing_key_file:
         from edge.security.mavlink_signing import MavlinkSigning
 
@@ -374,6 +378,13 @@ def preflight(cfg: DaemonConfig) -> None:
     bad_cpus = [c for c in cfg.service.cpus if c >= ncpu]
     if bad_cpus:
         raise ConfigError(f"{source}: [service] cpus {bad_cpus} do not exist (this machine has {ncpu})")
+    if open_model and cfg.selection.mode in ("semantic", "full"):  # base/quality run without the model
+        from edge.segmenter import Segmenter, SegmenterError
+
+        try:  # ONNX Runtime (edge.onnx_session) and the model's own description (edge.model_info)
+            Segmenter(model, intra_op_threads=1, batch_parallel=False, target_class=cfg.model.target_class).close()
+        except SegmenterError as e:
+            raise ConfigError(f"{source}: [model] path: {e}") from None
 
 
 def load_config(path: str | os.PathLike | None = None) -> DaemonConfig:
