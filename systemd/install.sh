@@ -60,26 +60,11 @@ else
     chmod 0644 "$unit"
 fi
 # Secrets: root-only on disk; the service gets its own copies via LoadCredential= (docs/security.md).
-run install -d -m 0700 "$secrets"
 dropin=/etc/systemd/system/edge-daemon.service.d/secrets.conf
-creds=()
-if [[ -d "$secrets" ]]; then
-    for f in "$secrets"/*; do
-        [[ -f "$f" ]] || continue
-        run chmod go-rwx "$f"
-        creds+=("LoadCredential=$(basename "$f"):$f")
-    done
-fi
-if ((${#creds[@]})); then
-    if ((dry)); then
-        echo "+ write $dropin:"; printf '    %s\n' "[Service]" "${creds[@]}"
-    else
-        install -d -m 0755 "$(dirname "$dropin")"
-        printf '%s\n' "# Written by install.sh from $secrets" "[Service]" "${creds[@]}" > "$dropin"
-        chmod 0644 "$dropin"
-    fi
+if ((dry)); then
+    bash "$here/secrets.sh" --dry-run "$secrets" "$dropin"
 else
-    run rm -f "$dropin"
+    bash "$here/secrets.sh" "$secrets" "$dropin"
 fi
 run systemctl daemon-reload
 if ! run "$venv/bin/edge-daemon" --check-config --config /etc/mininet-edge/daemon.toml; then

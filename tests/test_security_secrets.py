@@ -193,3 +193,40 @@ def test_unit_with_credentials_verifies(tmp_path):
     if "offline" in r.stderr.lower() and "fail" in r.stderr.lower() and r.returncode:
         pytest.skip(f"systemd-analyze cannot run here: {r.stderr.strip()[:200]}")
     assert r.returncode == 0 and r.stdout == r.stderr == "", r.stdout + r.stderr
+
+
+def test_install_never_follows_links_in_the_secrets_dir_and_takes_it_for_root(tmp_path):
+    """install.sh's secrets step (systemd/secrets.sh): a symlink or hard link in the secrets directory
+    could point at any file (chmod/chown would act on it, systemd would hand its content to the
+    service); a directory someone else made beforehand must end up root's."""
+    secrets = tmp_path / "secrets"
+    secrets.mkdir(mode=0o777)
+    key = secret_file(secrets / "mavlink-key", "00" * 32, mode=0o644)
+    victim, other = tmp_path / "victim", tmp_path / "other"
+    victim.write_text("not a secret of ours")
+    other.write_text("nor this")
+    os.chmod(victim, 0o644)
+    os.chmod(other, 0o644)
+    (secrets / "passwd-link").symlink_to(victim)
+    os.link(other, secrets / "hard-link")
+    r = subprocess.run(["bash", str(REPO / "systemd" / "install.sh"), "--dry-run", "--no-start", "--venv",
+                        str(tmp_path / "venv"), "--secrets", str(secrets)], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    assert "passwd-link" not in r.stdout and "hard-link" not in r.stdout  # no chmod, no LoadCredential=
+    assert f"chown root:root {secrets}" in r.stdout and f"LoadCredential=mavlink-key:{key}" in r.stdout
+    assert "skipping" in r.stderr and "symlink" in r.stderr and "hard links" in r.stderr
+    if os.geteuid() != 0:
+        pytest.skip("the real run (chown to root) needs root")
+    os.chown(secrets, 65534, 65534)  # made by someone else, world-writable
+    os.chown(key, 65534, 65534)
+    dropin = tmp_path / "dropin" / "secrets.conf"
+    r = subprocess.run(["bash", str(REPO / "systemd" / "secrets.sh"), str(secrets), str(dropin)],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    st = secrets.stat()
+    assert (st.st_uid, st.st_gid, st.st_mode & 0o777) == (0, 0, 0o700)
+    st = key.stat()
+    assert (st.st_uid, st.st_mode & 0o777) == (0, 0o600)
+    assert victim.stat().st_mode & 0o777 == 0o644 and other.stat().st_mode & 0o777 == 0o644
+    assert [line for line in dropin.read_text().splitlines() if line.startswith("LoadCredential=")] == [
+        f"LoadCredential=mavlink-key:{key}"]

@@ -3,6 +3,7 @@ example config and the install script are consistent with the code."""
 
 from __future__ import annotations
 
+import os
 import re
 import shutil
 import subprocess
@@ -64,6 +65,8 @@ def test_unit_has_the_required_settings():
     assert "CPUQuota" in k and "MemoryMax" in k
     assert "MAVLINK20=1" in " ".join(k["Environment"])
     assert "PrivateDevices" not in k  # would hide /dev/video* and serial ports
+    assert k["MemoryDenyWriteExecute"] == ["yes"] and k["UMask"] == ["0027"]
+    assert "ProcSubset" not in k  # see test_onnx_runtime_reads_proc_cpuinfo
     # The daemon's stop timeout must fit inside the unit's.
     stop = float(re.match(r"(\d+)s", k["TimeoutStopSec"][0]).group(1))
     assert ServiceSection().stop_timeout_s < stop
@@ -118,3 +121,65 @@ def test_install_script_dry_run(tmp_path):
     bad = subprocess.run(["bash", str(INSTALL), "--dry-run", "--model", str(tmp_path / "none.onnx")],
                          capture_output=True, text=True, timeout=60)
     assert bad.returncode == 1 and "does not exist" in bad.stderr
+
+
+# -- hardening that must not break the daemon (issue 19) -----------------------------------------
+
+# The kernel's own W^X switch (Linux 6.3+), what MemoryDenyWriteExecute=yes asks for: after it,
+# no mapping may become writable and executable. The launcher proves it holds, then runs the daemon.
+_MDWE_LAUNCHER = """
+import ctypes, mmap, os, sys
+libc = ctypes.CDLL(None, use_errno=True)
+if libc.prctl(65, 1, 0, 0, 0) != 0:  # PR_SET_MDWE, PR_MDWE_REFUSE_EXEC_GAIN
+    sys.exit(77)
+try:
+    mmap.mmap(-1, 4096, prot=mmap.PROT_READ | mmap.PROT_WRITE | mmap.PROT_EXEC)
+    sys.exit("W+X mapping still allowed")
+except OSError:
+    pass
+os.execv(sys.executable, [sys.executable, *sys.argv[1:]])
+"""
+
+
+def _daemon_on_the_sample(tmp_path: Path) -> Path:
+    sys.path.insert(0, str(REPO / "tests"))
+    from helpers import make_red_text_model
+
+    model = make_red_text_model(tmp_path / "m.onnx")
+    conf = tmp_path / "daemon.toml"
+    conf.write_text(f'[camera]\nrate = "fast"\n[model]\npath = "{model}"\n[mavlink]\nenabled = false\n'
+                    f'[outbox]\nroot = "{tmp_path / "state" / "outbox"}"\n'
+                    f'[service]\nstatus_file = "{tmp_path / "status.json"}"\nthreads = 2\n')
+    return conf
+
+
+@pytest.mark.slow
+def test_daemon_runs_with_memory_deny_write_execute(tmp_path):
+    """The full pipeline (ONNX Runtime inference, OpenCV decode, SQLite, JPEG) under W^X."""
+    conf = _daemon_on_the_sample(tmp_path)
+    r = subprocess.run([sys.executable, "-c", _MDWE_LAUNCHER, "-m", "edge.daemon", "-c", str(conf)], cwd=REPO,
+                       capture_output=True, text=True, timeout=300)
+    if r.returncode == 77:
+        pytest.skip("this kernel has no PR_SET_MDWE (Linux >= 6.3)")
+    log = r.stdout + r.stderr
+    assert r.returncode == 0, log[-3000:]
+    assert "camera source ended" in log and "keyframes stored" in log
+    assert len(os.listdir(tmp_path / "state" / "outbox" / "items")) >= 1
+
+
+def test_onnx_runtime_reads_proc_cpuinfo(tmp_path):
+    """Why the unit has no ProcSubset=pid: under it /proc/cpuinfo is gone, and ONNX Runtime's cpuinfo
+    fails (on ARM it then loses the core types it picks kernels by). If this ever stops failing,
+    ProcSubset=pid can go in."""
+    sys.path.insert(0, str(REPO / "tests"))
+    from helpers import make_red_text_model
+
+    model = make_red_text_model(tmp_path / "m.onnx")
+    load = f"from edge.segmenter import Segmenter; Segmenter({str(model)!r}, intra_op_threads=1)"
+    r = subprocess.run(["unshare", "-m", "sh", "-c", f"mount -t proc -o subset=pid proc /proc && "
+                        f"exec {sys.executable} -c \"{load}\""], cwd=REPO, capture_output=True, text=True,
+                       timeout=120)
+    if "mount" in r.stderr and r.returncode:
+        pytest.skip(f"cannot mount a subset=pid /proc here (needs root): {r.stderr.strip()[:200]}")
+    assert r.returncode == 0, r.stderr
+    assert "cpuinfo" in r.stderr and "failed" in r.stderr, r.stderr
