@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 
@@ -85,3 +86,12 @@ def test_config_file_and_bad_values(tmp_path, capsys):
     assert "uplink.rate_bytes_s" in capsys.readouterr().err
     assert main(["--config", str(tmp_path / "missing.toml"), "stats"]) == 2
     assert "no such config file" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("rate", ["nan", "inf", "-5", "0"])
+def test_drain_refuses_a_rate_that_would_switch_the_budget_off(tmp_path, capsys, rate):
+    make_box(tmp_path / "box")
+    rc = main(["--root", str(tmp_path / "box"), "drain", "--spool", str(tmp_path / "spool"), "--rate", rate])
+    err = capsys.readouterr().err
+    assert rc == 2 and "uplink.rate_bytes_s: must be a finite number > 0" in err and err.count("\n") == 1, err
+    assert not (tmp_path / "spool").exists() or not os.listdir(tmp_path / "spool")

@@ -145,6 +145,13 @@ def test_daemon_config_signing_keys_are_validated(tmp_path):
         preflight(load_config(_daemon_config(tmp_path, f'signing_key_file = "{bad}"')))
 
 
+@pytest.mark.parametrize("vehicle", ["uav3\n", "uav 3", "../uav3", ".."])
+def test_keygen_refuses_a_vehicle_name_that_is_not_one(tmp_path, vehicle):
+    r = run("-m", "edge.security.keygen", "token", "--vehicle", vehicle, str(tmp_path / "tok"))
+    assert r.returncode == 2 and "--vehicle must be 1-64 of" in r.stderr
+    assert not (tmp_path / "tok").exists()
+
+
 def test_keygen_writes_private_files_and_never_overwrites(tmp_path):
     key = tmp_path / "mavlink-key"
     r = run("-m", "edge.security.keygen", "mavlink", str(key))

@@ -92,7 +92,7 @@ def cmd_drain(box: Outbox, a: argparse.Namespace, conf: dict[str, Any]) -> int:
             raise ValueError("drain: give --mqtt HOST:PORT, --http URL or --spool DIR (or uplink.transport in --config)")
         settings = dict(conf.get(kind, {}))
     up_section = {k: v for k, v in conf.get("uplink", {}).items() if k != "transport"}
-    if a.rate:
+    if a.rate is not None:
         up_section["rate_bytes_s"] = a.rate
     if a.burst is not None:
         up_section["burst_bytes"] = a.burst

@@ -11,6 +11,7 @@ item the receiver refused or never acked backs off on its own.
 from __future__ import annotations
 
 import logging
+import math
 import random
 import threading
 import time
@@ -46,10 +47,11 @@ class UplinkConfig:
     expire_every_s: float = 10.0  # how often TTL expiry runs
 
     def validate(self) -> "UplinkConfig":
-        if not self.rate_bytes_s > 0:
-            raise ValueError(f"uplink.rate_bytes_s: must be > 0, got {self.rate_bytes_s!r}")
-        if self.burst_bytes < 0:
-            raise ValueError(f"uplink.burst_bytes: must be >= 0, got {self.burst_bytes!r}")
+        # Finite: an infinite (or NaN) rate would switch the bandwidth budget off without a word.
+        if not (math.isfinite(self.rate_bytes_s) and self.rate_bytes_s > 0):
+            raise ValueError(f"uplink.rate_bytes_s: must be a finite number > 0, got {self.rate_bytes_s!r}")
+        if not (math.isfinite(self.burst_bytes) and self.burst_bytes >= 0):
+            raise ValueError(f"uplink.burst_bytes: must be a finite number >= 0, got {self.burst_bytes!r}")
         if not isinstance(self.max_inflight, int) or self.max_inflight < 1:
             raise ValueError(f"uplink.max_inflight: must be an integer >= 1, got {self.max_inflight!r}")
         for name in ("ack_timeout_s", "retry_base_s", "retry_max_s", "link_retry_max_s", "expire_every_s"):
