@@ -14,7 +14,10 @@ What runs, side by side on this machine in one invocation:
 CPU is measured with psutil on each process (user + system, all threads) over the steady part of
 its run (from the first frame + ``--warmup`` s to the end of the clip) and given as % of 2 cores.
 "Dropped" is frames the daemon's own pipeline discarded (camera hand-off drop-oldest because the
-selector was behind). Targets (issue 8): daemon CPU <= 50 % of 2 cores, 0 frames dropped.
+selector was behind). Targets (issue 22): daemon CPU <= 25 % of 2 cores including decode, 0 frames
+dropped. ``--rule timer`` runs the visual trigger with the timer (a keyframe at least every
+second, so the model runs about once a second, as it did before ORB-SLAM2's rule was the
+default); the host line and load average are printed first (other jobs inflate CPU time too).
 
 Without ``--model``, an untrained MiniNet(2) is exported at 512x256 (the shipped models' input
 size): weights do not change the cost, only the scores. That needs torch (dev install).
@@ -39,10 +42,12 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from edge.daemon.config import SAMPLES_DIR  # noqa: E402
+from edge.host_cpu import host_line  # noqa: E402
 
 SAMPLE_VIDEO = SAMPLES_DIR / "text_sign.mp4"
 SAMPLE_TLOG = SAMPLES_DIR / "flight_slice.tlog"
 CORES = 2
+TARGET_PERCENT = 25.0
 
 _DECODE_ONLY = """
 import sys, time
@@ -126,7 +131,8 @@ def run_decode_only(clip: Path, warmup: float) -> dict:
             "seconds": round(w.t1 - w.t0, 1)}
 
 
-def run_daemon(clip: Path, model: Path, work: Path, warmup: float, threads: int, buffer: int) -> dict:
+def run_daemon(clip: Path, model: Path, work: Path, warmup: float, threads: int, buffer: int,
+               rule: str = "orb-slam2") -> dict:
     from edge.mavlink.recorded_autopilot import RecordedAutopilot
 
     s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -142,6 +148,8 @@ rate = "native"
 buffer = {buffer}
 [model]
 path = "{model}"
+[selection]
+visual_rule = "{rule}"
 [mavlink]
 connection = "udpin:127.0.0.1:{port}"
 [outbox]
@@ -201,8 +209,12 @@ def main(argv=None) -> int:
     ap.add_argument("--warmup", type=float, default=3.0, help="seconds after the first frame not measured")
     ap.add_argument("--threads", type=int, default=2, help="inference threads (default 2)")
     ap.add_argument("--buffer", type=int, default=0, help="[camera] buffer (default 0 = auto, the daemon default)")
+    ap.add_argument("--rule", choices=("orb-slam2", "timer"), default="orb-slam2",
+                    help="[selection] visual_rule: orb-slam2 (the default) or timer (a keyframe at least every "
+                         "second: the model runs about once a second)")
     ap.add_argument("--out", type=Path, help="write the figures as JSON here")
     a = ap.parse_args(argv)
+    print(f"host: {host_line()}")
     if (os.cpu_count() or 1) < CORES:
         print(f"bench: note: this machine has {os.cpu_count()} CPU(s); figures are % of {CORES} cores")
     with tempfile.TemporaryDirectory(prefix="bench-daemon-") as tmp:
@@ -218,7 +230,7 @@ def main(argv=None) -> int:
         base = run_decode_only(clip, a.warmup)
         print(f"decode only : {base['cpu_percent_of_2_cores']:5.1f} % of 2 cores over {base['seconds']} s, "
               f"{base['frames']} frames")
-        d = run_daemon(clip, model, work, a.warmup, a.threads, a.buffer)
+        d = run_daemon(clip, model, work, a.warmup, a.threads, a.buffer, a.rule)
         print(f"edge-daemon : {d['cpu_percent_of_2_cores']:5.1f} % of 2 cores over {d['seconds']} s, "
               f"{d['frames']} frames processed of {d['captured']} captured, {d['dropped']} dropped by the pipeline, "
               f"{d['candidates']} candidates, {d['selected']} selected ({d['model_frames']} frames through the model "
@@ -226,14 +238,15 @@ def main(argv=None) -> int:
               f"{d['threads']} threads on CPUs {d['cpus']}, exit {d['exit_code']}")
         ratio = d["cpu_percent_of_2_cores"] / base["cpu_percent_of_2_cores"] if base["cpu_percent_of_2_cores"] else 0
         print(f"daemon / decode-only CPU: {ratio:.2f}x")
-        ok_cpu = d["cpu_percent_of_2_cores"] <= 50.0
+        ok_cpu = d["cpu_percent_of_2_cores"] <= TARGET_PERCENT
         ok_drop = d["dropped"] == 0
-        print(f"target CPU <= 50 % of 2 cores: {'PASS' if ok_cpu else 'FAIL'}; "
+        print(f"load average after: {' / '.join(f'{x:.2f}' for x in os.getloadavg())}")
+        print(f"target CPU <= {TARGET_PERCENT:g} % of 2 cores: {'PASS' if ok_cpu else 'FAIL'}; "
               f"0 frames dropped: {'PASS' if ok_drop else 'FAIL'}")
         if a.out:
             a.out.parent.mkdir(parents=True, exist_ok=True)
             a.out.write_text(json.dumps({"clip": {"frames": n, "size": [1280, 720], "fps": 30, "codec": a.codec},
-                                         "model": str(a.model or "untrained MiniNet(2) 512x256"),
+                                         "model": str(a.model or "untrained MiniNet(2) 512x256"), "rule": a.rule, "host": host_line(),
                                          "decode_only": base, "daemon": d, "ratio": round(ratio, 3),
                                          "pass": {"cpu": ok_cpu, "dropped": ok_drop}}, indent=1))
     return 0
