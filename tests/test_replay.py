@@ -323,3 +323,20 @@ def test_random_control_draws_one_frame_from_each_quality_window():
     assert any(s["random"] != s["quality"] for b in (100, 50) for s in got[b])
     with pytest.raises(ValueError, match="add mode quality"):
         run_budgets(stream, cfg, None, ["base", "random"], [100], log=lambda m: None)
+
+
+def test_replay_rule_orb_slam2_keyframes_a_static_view_once_and_timer_every_second(tmp_path):
+    data = tmp_path / "static"
+    data.mkdir()
+    frame = pan(texture(13, w=400, h=200), 0, w=200, h=150)
+    for i in range(35):
+        cv2.imwrite(str(data / f"{i:04d}.png"), frame)
+    got = {}
+    for rule in ("orb-slam2", "timer"):
+        out = tmp_path / rule
+        assert main([str(data), "--out", str(out), "--mode", "base", "--fps", "10", "--rule", rule]) == 0
+        got[rule] = [json.loads(x) for x in (out / "keyframes.jsonl").read_text().splitlines()]
+        assert json.loads((out / "summary.json").read_text())["visual_rule"] == rule
+    assert [(k["frame"], k["base_reason"]) for k in got["orb-slam2"]] == [(0, "first")]
+    assert [(k["frame"], k["base_reason"]) for k in got["timer"]] == [
+        (0, "first"), (10, "max_frames"), (20, "max_frames"), (30, "max_frames")]
