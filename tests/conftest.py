@@ -28,3 +28,31 @@ def udpin_link():
     lk.port = port
     yield lk
     lk.stop()
+
+
+@pytest.fixture()
+def serve(tmp_path):
+    """Start edge-ground's HTTP receiver in this process on a free loopback port:
+    ``serve(store=None, **GroundHTTPServer options)``; each gets its own store unless one is given.
+    Every server (and the stores it made) is shut down after the test."""
+    import threading
+
+    from ground.http import GroundHTTPServer
+    from ground.store import GroundStore
+
+    servers = []
+
+    def start(store=None, **kw):
+        own = store is None
+        srv = GroundHTTPServer(store or GroundStore(tmp_path / f"ground{len(servers)}"), "127.0.0.1", 0, **kw)
+        srv.own_store = own
+        threading.Thread(target=srv.serve_forever, kwargs={"poll_interval": 0.05}, daemon=True).start()
+        servers.append(srv)
+        return srv
+
+    yield start
+    for s in servers:
+        s.shutdown()
+        s.server_close()
+        if s.own_store:
+            s.store.close()

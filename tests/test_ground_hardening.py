@@ -28,7 +28,6 @@ import pytest
 from edge.outbox import Outbox, OutboxConfig, make_transport
 from edge.outbox import envelope as env_mod
 from edge.outbox.transports.http import CONTENT_TYPE
-from ground.http import GroundHTTPServer
 from ground.mqtt import GroundMQTTSubscriber
 from ground.store import QUARANTINE_DIR, GroundStore
 
@@ -213,25 +212,9 @@ def test_a_receiver_thread_that_dies_anyway_makes_edge_ground_exit_1(tmp_path, m
 
 # -- HTTP --------------------------------------------------------------------------------------
 
-@pytest.fixture
-def http_server(tmp_path):
-    servers = []
-
-    def start(store: GroundStore | None = None, **kw) -> GroundHTTPServer:
-        srv = GroundHTTPServer(store or GroundStore(tmp_path / f"g{len(servers)}"), "127.0.0.1", 0, **kw)
-        threading.Thread(target=srv.serve_forever, kwargs={"poll_interval": 0.1}, daemon=True).start()
-        servers.append(srv)
-        return srv
-
-    yield start
-    for s in servers:
-        s.shutdown()
-        s.server_close()
-
-
 @pytest.mark.parametrize("name", sorted(HOSTILE))
-def test_http_answers_400_for_hostile_metadata_and_writes_nothing_invalid(tmp_path, http_server, name):
-    srv = http_server()
+def test_http_answers_400_for_hostile_metadata_and_writes_nothing_invalid(tmp_path, serve, name):
+    srv = serve()
     body = tmp_path / "body"
     body.write_bytes(raw_envelope(HOSTILE[name]))
     code, text, _ = post_with_curl(srv.url, body, name)
@@ -257,9 +240,9 @@ def test_envelope_decoding_caps_depth_and_refuses_non_finite_numbers():
 
 
 @pytest.mark.slow
-def test_http_answers_500_while_the_database_is_locked_then_quarantines(tmp_path, http_server, locked_store):
+def test_http_answers_500_while_the_database_is_locked_then_quarantines(tmp_path, serve, locked_store):
     store, holder = locked_store
-    srv = http_server(store)
+    srv = serve(store)
     body = tmp_path / "body"
     body.write_bytes(env_mod.encode(env_mod.Envelope("lk1", "uav1", time.time(), 1.0, b"\xff\xd8locked")))
     for attempt in (1, 2):
@@ -273,8 +256,8 @@ def test_http_answers_500_while_the_database_is_locked_then_quarantines(tmp_path
     assert code == 200 and json.loads(text)["id"] == "ok1" and store.ids() == ["ok1"]
 
 
-def test_an_unexpected_error_is_a_500_answer_not_a_dropped_connection(tmp_path, http_server, monkeypatch):
-    srv = http_server()
+def test_an_unexpected_error_is_a_500_answer_not_a_dropped_connection(tmp_path, serve, monkeypatch):
+    srv = serve()
     monkeypatch.setattr(GroundStore, "count", lambda self: 1 // 0)  # a bug in a GET route
     r = curl("-o", "-", "-w", "\n%{http_code}", srv.url.replace("/v1/keyframes", "/v1/health"))
     body, _, code = r.stdout.decode().rpartition("\n")

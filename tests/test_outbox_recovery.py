@@ -48,6 +48,13 @@ def queue(*args: str) -> subprocess.CompletedProcess:
                           text=True, timeout=120)
 
 
+def drop_index(root) -> None:
+    """Delete outbox.db and its -wal/-shm, as a lost index (or a person) would leave it."""
+    for n in os.listdir(root):
+        if n.startswith("outbox.db"):
+            os.unlink(root / n)
+
+
 def item_files(root) -> set[str]:
     return {n[:-5] for n in os.listdir(root / "items") if n.endswith(".mnkf")}
 
@@ -64,9 +71,7 @@ def assert_all_there(root, sums: dict[str, str]) -> None:
 def test_empty_index_then_stats_deletes_nothing_and_the_owner_reindexes(tmp_path):
     root = tmp_path / "box"
     sums = fill(root, 5)
-    for n in os.listdir(root):
-        if n.startswith("outbox.db"):
-            os.unlink(root / n)
+    drop_index(root)
     (root / "outbox.db").write_bytes(b"")  # `: > outbox.db`
     r = queue("--root", str(root), "stats")
     assert r.returncode == 0, r.stderr
@@ -99,9 +104,7 @@ def test_an_older_index_restored_over_a_newer_one_loses_no_newer_item(tmp_path):
 def test_a_foreign_index_is_set_aside_untouched_and_the_files_indexed(tmp_path):
     root = tmp_path / "box"
     sums = fill(root, 4)
-    for n in os.listdir(root):
-        if n.startswith("outbox.db"):
-            os.unlink(root / n)
+    drop_index(root)
     other = sqlite3.connect(root / "outbox.db")  # e.g. the ground's ground.db copied here by mistake
     other.execute("CREATE TABLE keyframes(id TEXT PRIMARY KEY)")
     other.execute("INSERT INTO keyframes VALUES('x')")
@@ -216,3 +219,34 @@ def test_full_disk_is_reported_as_full_and_recover_changes_nothing(tmp_path):
         r = queue("--root", str(root), "stats")
         assert r.returncode == 0 and "outbox 15/" in r.stdout and not r.stderr, r.stderr
         assert_all_there(root, sums)
+
+
+@pytest.mark.slow
+def test_kill9_of_the_uplink_mid_drain_loses_nothing_and_stores_each_item_once(tmp_path):
+    from helpers import Ground, free_port, ground_db, wait_for
+
+    root = tmp_path / "box"
+    sums = fill(root, 10, size=20_000)
+    ground = Ground(tmp_path / "ground", http_port=free_port()).start()
+
+    def on_ground() -> list[str]:
+        with ground_db(tmp_path / "ground") as db:
+            return [r[0] for r in db.execute("SELECT id FROM keyframes")]
+
+    try:
+        proc = subprocess.Popen([sys.executable, "-m", "edge.outbox.cli", "--root", str(root), "drain", "--http",
+                                 ground.url, "--rate", "20000", "--burst", "20000"], cwd=REPO,
+                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        wait_for(lambda: len(on_ground()) >= 2, 30, "the first items on the ground")
+        proc.send_signal(signal.SIGKILL)  # mid-drain: an item on the wire, acks not yet recorded
+        proc.wait()
+        got = set(on_ground())
+        assert 0 < len(got) < 10
+        with Outbox(cfg(root), readonly=True) as box:
+            left = {i.id for i in box.list()}
+        assert left | got == set(sums) and item_files(root) == left  # an acked item may be left: never lost
+        r = queue("--root", str(root), "drain", "--http", ground.url, "--rate", "500000", "--timeout", "30")
+        assert r.returncode == 0, r.stdout + r.stderr
+        assert sorted(on_ground()) == sorted(sums) and not item_files(root)
+    finally:
+        ground.stop()

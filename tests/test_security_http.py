@@ -6,7 +6,6 @@ from __future__ import annotations
 import http.client
 import json
 import ssl
-import threading
 import time
 
 import numpy as np
@@ -14,8 +13,6 @@ import pytest
 
 from edge.outbox import Outbox, OutboxConfig, Uplink, UplinkConfig, make_transport
 from edge.outbox import envelope as env_mod
-from ground.http import GroundHTTPServer
-from ground.store import GroundStore
 from edge.outbox.transports.http import CONTENT_TYPE
 from ground.receiver import RateLimiter, TokenTable
 from edge.security.tls import client_context, server_context
@@ -29,24 +26,6 @@ TOKENS = {"uav1": "t1-" + "a" * 40, "uav2": "t2-" + "b" * 40}
 @pytest.fixture()
 def token_file(tmp_path):
     return secret_file(tmp_path / "tokens", "# vehicle token\n" + "".join(f"{v} {t}\n" for v, t in TOKENS.items()))
-
-
-@pytest.fixture()
-def serve(tmp_path):
-    servers = []
-
-    def start(**kw) -> GroundHTTPServer:
-        store = GroundStore(tmp_path / f"ground{len(servers)}")
-        srv = GroundHTTPServer(store, "127.0.0.1", 0, **kw)
-        threading.Thread(target=srv.serve_forever, kwargs={"poll_interval": 0.05}, daemon=True).start()
-        servers.append(srv)
-        return srv
-
-    yield start
-    for s in servers:
-        s.shutdown()
-        s.server_close()
-        s.store.close()
 
 
 def envelope(item_id="k1", vehicle="uav1", payload=b"\xff\xd8keyframe", **meta) -> bytes:

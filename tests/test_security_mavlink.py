@@ -208,21 +208,12 @@ def test_signing_key_file_formats_and_mode(tmp_path):
         MavlinkSigning(KEY, allow_unsigned=["NOPE"])
 
 
-@pytest.mark.slow
-def test_daemon_with_a_signing_key_hears_only_the_signed_autopilot(tmp_path):
-    """edge-daemon end to end (selection 'base': no model needed): an unsigned autopilot speaks
-    first, a signed one after it; the daemon locks on to the signed one and signs its own HEARTBEAT."""
-    import json
-    import signal
-    import subprocess
-    import sys
-    from pathlib import Path
-
-    repo = Path(__file__).resolve().parents[1]
+def _signed_daemon_config(tmp_path, port: int, outbox_root, extra_mavlink: str = ""):
+    """edge-daemon in selection 'base' (no model needed) on the sample video, listening on ``port``
+    with the test key. -> (config path, status file)."""
     key = secret_file(tmp_path / "mavlink-key", KEY.hex() + "\n")
     model = tmp_path / "model.onnx"
     model.write_bytes(b"unused in base mode")
-    port = free_udp_port()
     status_file = tmp_path / "status.json"
     conf = tmp_path / "daemon.toml"
     conf.write_text(f"""
@@ -235,13 +226,29 @@ mode = "base"
 [mavlink]
 connection = "udpin:127.0.0.1:{port}"
 signing_key_file = "{key}"
-telemetry_timeout_s = 1.0
+{extra_mavlink}
 [outbox]
-root = "{tmp_path / 'outbox'}"
+root = "{outbox_root}"
 [service]
 status_file = "{status_file}"
 threads = 1
 """)
+    return conf, status_file
+
+
+@pytest.mark.slow
+def test_daemon_with_a_signing_key_hears_only_the_signed_autopilot(tmp_path):
+    """edge-daemon end to end (selection 'base': no model needed): an unsigned autopilot speaks
+    first, a signed one after it; the daemon locks on to the signed one and signs its own HEARTBEAT."""
+    import json
+    import signal
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    repo = Path(__file__).resolve().parents[1]
+    port = free_udp_port()
+    conf, status_file = _signed_daemon_config(tmp_path, port, tmp_path / "outbox", "telemetry_timeout_s = 1.0")
     log_path = tmp_path / "daemon.log"
     with open(log_path, "w") as log_file:
         proc = subprocess.Popen([sys.executable, "-m", "edge.daemon", "-c", str(conf)], cwd=repo,
@@ -343,28 +350,8 @@ def test_daemon_restart_refuses_replays_of_the_last_run(tmp_path):
     from pathlib import Path
 
     repo = Path(__file__).resolve().parents[1]
-    key = secret_file(tmp_path / "mavlink-key", KEY.hex() + "\n")
-    model = tmp_path / "model.onnx"
-    model.write_bytes(b"unused in base mode")
     port = free_udp_port()
-    status_file = tmp_path / "status.json"
-    conf = tmp_path / "daemon.toml"
-    conf.write_text(f"""
-[camera]
-loop = true
-[model]
-path = "{model}"
-[selection]
-mode = "base"
-[mavlink]
-connection = "udpin:127.0.0.1:{port}"
-signing_key_file = "{key}"
-[outbox]
-root = "{tmp_path / 'state' / 'outbox'}"
-[service]
-status_file = "{status_file}"
-threads = 1
-""")
+    conf, status_file = _signed_daemon_config(tmp_path, port, tmp_path / "state" / "outbox")
 
     def status() -> dict:
         try:
