@@ -179,6 +179,7 @@ def test_a_locked_database_costs_retries_not_the_mqtt_thread_and_is_quarantined_
         broker.stop()
 
 
+@pytest.mark.slow
 def test_a_receiver_thread_that_dies_anyway_makes_edge_ground_exit_1(tmp_path, monkeypatch):
     """A bug outside the guarded handler (here: in the callback itself) ends paho's loop; edge-ground
     must notice and exit non-zero, not stay up and "ready" receiving nothing."""
@@ -373,6 +374,7 @@ def test_healthz_follows_a_broker_outage_and_keyframes_wait_on_the_drone(tmp_pat
 
 # -- the command line ----------------------------------------------------------------------------
 
+@pytest.mark.slow
 @pytest.mark.parametrize("args, says", [
     (["--http", "127.0.0.1:99999"], "--http must be HOST:PORT with a port in 0..65535"),
     (["--http", "8080"], "--http must be HOST:PORT"),

@@ -167,6 +167,7 @@ def test_daemon_runs_with_memory_deny_write_execute(tmp_path):
     assert len(os.listdir(tmp_path / "state" / "outbox" / "items")) >= 1
 
 
+@pytest.mark.slow
 def test_onnx_runtime_reads_proc_cpuinfo(tmp_path):
     """Why the unit has no ProcSubset=pid: under it /proc/cpuinfo is gone, and ONNX Runtime's cpuinfo
     fails (on ARM it then loses the core types it picks kernels by). If this ever stops failing,
