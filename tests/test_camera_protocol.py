@@ -134,9 +134,11 @@ def test_capture_log_keeps_indexes_across_restarts_and_finalises_what_a_crash_le
         CaptureLog(garbage)
 
 
-def test_file_url_is_the_receivers_item_url_or_the_viewers_scheme():
+def test_file_url_is_the_receivers_item_url_or_the_viewers_scheme(monkeypatch):
     from edge.daemon.build import capture_log_path, file_url_for
     from edge.daemon.config import ConfigError, parse_config
+
+    monkeypatch.delenv("STATE_DIRECTORY", raising=False)  # outside systemd: beside the outbox
 
     cfg = parse_config({"outbox": {"root": "/srv/edge/outbox", "vehicle": "uav3"}})
     assert file_url_for(cfg)("abc", 4) == "mininet-edge://uav3/abc"
@@ -148,6 +150,8 @@ def test_file_url_is_the_receivers_item_url_or_the_viewers_scheme():
                                     "capture_log": "/data/caps.db"}})
     assert file_url_for(cfg)("abc", 4) == "http://viewer:8080/drone/4/abc.jpg"
     assert capture_log_path(cfg) == Path("/data/caps.db")
+    monkeypatch.setenv("STATE_DIRECTORY", "/var/lib/mininet-edge")  # under the unit's StateDirectory=
+    assert capture_log_path(parse_config({})) == Path("/var/lib/mininet-edge/captures.db")
     with pytest.raises(ConfigError, match=r"\[mavlink\] file_url must be a URL template of at most 205"):
         parse_config({"mavlink": {"file_url": "http://x/{nope}"}})
     # The ground reads each form back to (vehicle, item id); the fragment is not part of the name.

@@ -177,9 +177,11 @@ class MavlinkParts:
 
 
 def capture_log_path(cfg: DaemonConfig) -> Path:
-    """``[mavlink] capture_log``, else captures.db in the state directory: beside the outbox's
-    directory (/var/lib/mininet-edge/captures.db with the default outbox)."""
-    return Path(cfg.mavlink.capture_log or Path(cfg.outbox.root).parent / "captures.db")
+    """``[mavlink] capture_log``, else captures.db in the daemon's state directory
+    (``edge.daemon.config.state_directory``: /var/lib/mininet-edge/captures.db by default)."""
+    from edge.daemon.config import state_directory
+
+    return Path(cfg.mavlink.capture_log) if cfg.mavlink.capture_log else state_directory(cfg.outbox) / "captures.db"
 
 
 def file_url_for(cfg: DaemonConfig) -> Callable[[str, int], str]:

@@ -152,7 +152,7 @@ class MavlinkSection:
     # directory ($STATE_DIRECTORY under systemd, else the directory holding [outbox] root).
     signing_state_file: str = key("", types=(str,))
     # The camera (edge.mavlink.camera_component, docs/daemon.md "Camera component"):
-    # capture_log "" = captures.db in the state directory (beside the outbox's directory);
+    # capture_log "" = captures.db in the state directory (as signing_state_file);
     # file_url "" = the item's URL on the HTTP ground receiver, else mininet-edge://{vehicle}/{id}.
     capture_log: str = key("", types=(str,))
     file_url: str = key("", types=(str,), check=_url_template_ok,
