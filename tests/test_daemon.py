@@ -207,6 +207,7 @@ source = "{video}"
 path = "{model_path}"
 [selection]
 max_window = 30
+visual_rule = "timer"  # a keyframe a second: this video gives ORB-SLAM2's rule only 3 in 31 s
 [mavlink]
 connection = "udpin:127.0.0.1:{port}"
 timesync_hz = 10

@@ -61,12 +61,22 @@ def main(argv: list[str] | None = None) -> int:
 
     if a.command == "status" and a.status_file:
         return show_status(Path(a.status_file), a.json)
+    service = a.command == "run" and not a.check_config
+    if service:
+        # The service's own log from the first line: a bad config or a dead camera at start is one
+        # journal entry at priority err (journalctl -p err), not an info-level stderr line.
+        from edge.daemon.logs import setup_logging
+
+        setup_logging("info")
     try:
         cfg = load_config(a.config)
         if a.command != "status":  # `status` reads the status file only: no model, device or secret
             preflight(cfg, open_model=a.check_config)
     except ConfigError as e:
-        print(f"edge-daemon: {e}", file=sys.stderr)
+        if service:
+            log.error("edge-daemon: %s", e)
+        else:
+            print(f"edge-daemon: {e}", file=sys.stderr)
         return 1
     if a.command == "status":
         return show_status(Path(cfg.service.status_file), a.json)
@@ -74,10 +84,9 @@ def main(argv: list[str] | None = None) -> int:
         print(_summary(cfg))
         return 0
 
-    from edge.daemon.logs import setup_logging
     from edge.daemon.service import Daemon, DaemonError
 
-    setup_logging(cfg.service.log_level)
+    logging.getLogger().setLevel(cfg.service.log_level.upper())
     daemon = Daemon(cfg, config_path=a.config or (cfg.source if cfg.source != "<defaults>" else None))
     daemon.install_signal_handlers()
     try:
