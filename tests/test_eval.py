@@ -155,7 +155,7 @@ def test_cli_prints_json_and_fails_cleanly(tmp_path, capsys):
     torch.manual_seed(0)
     ck = _save(tmp_path / "m.pt", MiniNet(2))
     folder = make_icdar_folder(tmp_path / "d", n=3)
-    assert eval_main([str(ck), str(folder), "--ids", "2-3", "--input-size", "192x128"]) == 0
+    assert eval_main([str(ck), str(folder), "--ids", "2-3", "--input-size", "192x128", "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["images"] == 2 and out["input_size"] == "192x128" and out["ids"] == "2-3"
     assert {"iou", "precision", "recall"} <= set(out)
@@ -192,14 +192,14 @@ def test_cli_compare_prints_both_models_and_the_interval(tmp_path, capsys):
     torch.manual_seed(1)
     ck_b = _save(tmp_path / "b.pt", MiniNet(2))
     folder = make_icdar_folder(tmp_path / "d", n=4)
-    assert eval_main([str(ck_a), str(folder), "--compare", str(ck_b), "--bootstrap", "500"]) == 0
+    assert eval_main([str(ck_a), str(folder), "--compare", str(ck_b), "--bootstrap", "500", "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["a"]["images"] == out["b"]["images"] == 4
     assert out["a"]["model"]["path"] == str(ck_a) and out["b"]["model"]["path"] == str(ck_b)
     assert out["delta"]["iou"] == pytest.approx(out["b"]["iou"] - out["a"]["iou"], abs=2e-3)
     lo, hi = out["delta"]["iou_95"]
     assert lo <= hi and out["delta"]["bootstrap"] == 500
-    assert eval_main([str(ck_a), str(folder), "--compare", str(ck_a)]) == 0
+    assert eval_main([str(ck_a), str(folder), "--compare", str(ck_a), "--json"]) == 0
     same = json.loads(capsys.readouterr().out)["delta"]
     assert same["iou"] == 0 and same["iou_95"] == [0, 0] and same["p_not_better"] == 1.0
     assert eval_main([str(ck_a), str(folder), "--compare", str(tmp_path / "missing.pt")]) == 2

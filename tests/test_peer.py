@@ -59,7 +59,7 @@ def test_edge_eval_seg_scores_the_peer_by_the_same_rule(tmp_path, capsys):
     cv2.imwrite(str(tmp_path / "images" / "img_1.png"), img)
     (tmp_path / "gt" / "gt_img_1.txt").write_text(f"{x0 + 15},{y0 + 20},{x1 - 15},{y0 + 20},{x1 - 15},{y1 - 20},"
                                                   f"{x0 + 15},{y1 - 20},OPEN DAILY\n")
-    assert eval_main(["ppocr-det", str(tmp_path)]) == 0
+    assert eval_main(["ppocr-det", str(tmp_path), "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["model"]["kind"] == "peer" and out["input_size"] == "512x256"
     assert out["iou"] > 40 and out["images"] == 1

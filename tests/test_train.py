@@ -212,7 +212,7 @@ def test_init_from_fine_tunes_from_another_run(tmp_path):
 @pytest.mark.slow
 def test_cli_trains_and_reports_bad_input(tmp_path, capsys):
     cfg = write_recipe(tmp_path, iterations=2)
-    assert train_main([str(cfg), "--out", str(tmp_path / "cli"), "--no-progress"]) == 0
+    assert train_main([str(cfg), "--out", str(tmp_path / "cli"), "--no-progress", "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["iterations"] == 2
     assert train_main([str(tmp_path / "missing.toml")]) == 2
     assert "cannot read config" in capsys.readouterr().err
