@@ -212,10 +212,13 @@ def run_export(opts: ExportOptions) -> dict:
         f"{k} p50 {v['p50_ms']:.2f} ms (min {v['min_ms']:.2f}, CPU {v['cpu_ms_per_run']:.2f} ms/run)"
         for k, v in lat.items() if isinstance(v, dict)) + f"; load average {lat['load_average_1min']}")
     report["seconds"] = round(time.perf_counter() - t0, 1)
-    report["gates_passed"] = not failures
+    from export.report import gate_states, write_reports
+
+    report["gates"] = gate_states(report)
+    # True only when every gate ran and passed; None when none failed but one did not run.
+    report["gates_passed"] = False if failures else (None if "not run" in report["gates"].values() else True)
     report["gate_failures"] = [m for m, _ in failures]
 
-    from export.report import write_reports
     jpath, mpath = write_reports(report, opts.outdir)
     log(f"wrote {jpath} and {mpath}")
     if failures:
@@ -335,7 +338,7 @@ def _int8_stage(opts, meta, model, raw, x_check, raw_ref, input_size, batch, fee
                 "or --calib-method percentile"
                 if opts.auto_exclude else "try --auto-exclude 4, or see layer_error in export-report.md for nodes to exclude")
         failures.append((f"accuracy gate failed: INT8 text IoU drop {drop:.2f} points, 95 % interval up to "
-                         f"{hi:.2f} > --max-iou-drop {opts.max_iou_drop} ({hint})", 3))
+                         f"{hi:.2f} > --max-iou-drop {opts.max_iou_drop} ({hint})", 1))
 
 
 def _evaluate(opts, path: Path, batch: int, td: Path, label: str) -> dict:

@@ -7,7 +7,7 @@ from pathlib import Path
 
 from edge.durable import write_atomic
 
-__all__ = ["write_reports", "to_markdown"]
+__all__ = ["write_reports", "to_markdown", "gate_states", "gates_line"]
 
 
 def write_reports(report: dict, outdir: Path) -> tuple[Path, Path]:
@@ -15,6 +15,34 @@ def write_reports(report: dict, outdir: Path) -> tuple[Path, Path]:
     write_atomic(j, json.dumps(report, indent=2, sort_keys=False, default=str) + "\n")
     write_atomic(m, to_markdown(report))
     return j, m
+
+
+def gate_states(report: dict) -> dict[str, str]:
+    """Each gate of an export as "passed", "failed" or "not run" (the report's, the console's and
+    the Markdown's one wording)."""
+    states = {"parity": "passed" if report["parity_fp32_vs_torch"]["passed"] else "failed"}
+    if "int8" in report:
+        acc = report.get("accuracy", {})
+        states["int8_accuracy"] = ("not run" if "skipped" in acc or not acc
+                                   else "passed" if acc.get("passed") else "failed")
+    return states
+
+
+def gates_line(report: dict) -> str:
+    """``parity passed, INT8 accuracy not run (no --val folder given)``."""
+    names = {"parity": "parity", "int8_accuracy": "INT8 accuracy"}
+    why = {"int8_accuracy": report.get("accuracy", {}).get("skipped")}
+    parts = []
+    for k, v in (report.get("gates") or gate_states(report)).items():
+        reason = why.get(k) if v == "not run" else None
+        parts.append(f"{names.get(k, k)} {v}" + (f" ({reason.split(':')[0]})" if reason else ""))
+    return ", ".join(parts)
+
+
+def _gates(r: dict) -> str:
+    if r.get("gates_passed") is False:
+        return "**FAILED**: " + "; ".join(r.get("gate_failures", [])) + f" ({gates_line(r)})"
+    return ("all passed: " if r.get("gates_passed") else "") + gates_line(r)
 
 
 def _row(*cells) -> str:
@@ -27,7 +55,7 @@ def to_markdown(r: dict) -> str:
             f"- input: {r['input_size'][0]}x{r['input_size'][1]} (WxH), batch {r['batch']}, opset {r.get('opset')}",
             f"- model hash {r['model_hash'][:16]}…, config hash {str(r.get('config_hash'))[:16]}…",
             f"- versions: {', '.join(f'{k} {v}' for k, v in r['versions'].items())}",
-            f"- gates: {'all passed' if r.get('gates_passed') else 'FAILED: ' + '; '.join(r.get('gate_failures', []))}",
+            f"- gates: {_gates(r)}",
             ""]
     out += ["## Files", "", _row("file", "size (MB)", "nodes"), _row("---", "---", "---"),
             _row("model.onnx", r["fp32"]["size_mb"], r["fp32"]["nodes"])]

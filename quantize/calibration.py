@@ -16,7 +16,8 @@ from onnxruntime.quantization import CalibrationDataReader
 
 from edge.contract import INPUT_CONTRACT, InputContract, preprocess
 
-__all__ = ["CalibrationError", "IMAGE_SUFFIXES", "VIDEO_SUFFIXES", "load_calibration_images", "ArrayReader"]
+__all__ = ["CalibrationError", "IMAGE_SUFFIXES", "VIDEO_SUFFIXES", "load_calibration_images", "check_calibration_source",
+           "ArrayReader"]
 
 IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".bmp", ".webp", ".tif", ".tiff"}
 VIDEO_SUFFIXES = {".mp4", ".avi", ".mkv", ".mov", ".webm", ".m4v"}
@@ -71,6 +72,41 @@ def _from_video(path: Path, count: int) -> list[np.ndarray]:
     if not images:
         raise CalibrationError(f"no frames could be decoded from {path}")
     return images
+
+
+def check_calibration_source(source: str | Path, count: int) -> str:
+    """What :func:`load_calibration_images` would refuse, found in milliseconds (before a slow
+    export): a count below 1, a missing source, a folder without a decodable image, a video that
+    does not open or decode. Returns a short description of the source."""
+    if count < 1:
+        raise CalibrationError(f"--calib-count must be >= 1, got {count}")
+    src = Path(source)
+    if not src.exists():
+        raise CalibrationError(f"calibration source not found: {src}")
+    if src.is_dir():
+        files = sorted(p for p in src.rglob("*") if p.suffix.lower() in IMAGE_SUFFIXES and p.is_file())
+        if not files:
+            raise CalibrationError(f"no images ({', '.join(sorted(IMAGE_SUFFIXES))}) in calibration folder {src}")
+        if not any(cv2.imread(str(p), cv2.IMREAD_COLOR) is not None for p in files[:20]):
+            raise CalibrationError(f"cannot decode the images in calibration folder {src} (the first 20 tried)")
+        return f"folder of {len(files)} images"
+    if src.suffix.lower() in VIDEO_SUFFIXES:
+        cap = cv2.VideoCapture(str(src))
+        try:
+            if not cap.isOpened():
+                raise CalibrationError(f"cannot open calibration video {src} (corrupt, or not a video)")
+            ok, frame = cap.read()
+            if not ok or frame is None:
+                raise CalibrationError(f"no frames could be decoded from calibration video {src}")
+            return f"video of {int(cap.get(cv2.CAP_PROP_FRAME_COUNT) or 0)} frames"
+        finally:
+            cap.release()
+    if src.suffix.lower() in IMAGE_SUFFIXES:
+        if cv2.imread(str(src), cv2.IMREAD_COLOR) is None:
+            raise CalibrationError(f"cannot decode calibration image {src}")
+        return "one image"
+    raise CalibrationError(f"calibration source {src} is neither a folder, an image nor a video "
+                           f"({', '.join(sorted(VIDEO_SUFFIXES))})")
 
 
 def load_calibration_images(source: str | Path, count: int, input_size: tuple[int, int],

@@ -24,7 +24,7 @@ from pathlib import Path
 import pytest
 
 from edge.daemon.config import ConfigError, load_config, parse_config, preflight
-from edge.daemon.logs import setup_logging
+from edge.cli import setup_logging
 from edge.sdnotify import Notifier, watchdog_interval
 from helpers import NotifySocket, free_udp_port, need_file
 
@@ -120,7 +120,7 @@ def test_check_config_cli(tmp_path, model_path):
     bad.write_text("[camera]\nbuffer = 'x'\n")
     r = subprocess.run([sys.executable, "-m", "edge.daemon", "--check-config", "-c", str(bad)],
                        capture_output=True, text=True, timeout=60)
-    assert r.returncode == 1 and r.stderr.count("\n") == 1 and "buffer must be an integer" in r.stderr
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "buffer must be an integer" in r.stderr
 
 
 @pytest.mark.slow
@@ -133,8 +133,8 @@ def test_check_config_opens_the_model_with_onnx_runtime(tmp_path):
     junk = tmp_path / "junk.onnx"
     junk.write_bytes(os.urandom(4096))
     nhwc = make_red_text_model(tmp_path / "nhwc.onnx", metadata={**model_metadata(128, 64), "input_layout": "NHWC"})
-    cases = [(good, "text", 0, "OK"), (junk, "text", 1, "[model] path: cannot load model"),
-             (good, "sign", 1, "has no class 'sign'"), (nhwc, "text", 1, "is not NCHW/float32")]
+    cases = [(good, "text", 0, "OK"), (junk, "text", 2, "[model] path: cannot load model"),
+             (good, "sign", 2, "has no class 'sign'"), (nhwc, "text", 2, "is not NCHW/float32")]
     for model, cls, rc, says in cases:
         conf = _write(tmp_path, f"[model]\npath = '{model}'\ntarget_class = '{cls}'\n"
                                 f"[outbox]\nroot = '{tmp_path / 'ob'}'\n")
@@ -174,6 +174,36 @@ def test_watchdog_interval():
     assert watchdog_interval({"WATCHDOG_USEC": "10000000"}) == 5.0
     assert watchdog_interval({"WATCHDOG_USEC": "10000000", "WATCHDOG_PID": str(os.getpid() + 1)}) is None
     assert watchdog_interval({}) is None
+
+
+def journal_stream_of(f) -> str:
+    st = os.fstat(f.fileno())
+    return f"{st.st_dev}:{st.st_ino}"
+
+
+def test_journald_prefixes_only_when_stderr_is_the_journal(tmp_path, monkeypatch):
+    """$JOURNAL_STREAM names the journal's stream; a terminal or a redirected stderr that merely
+    inherited the variable gets plain lines."""
+    journal, other = open(tmp_path / "journal", "w"), open(tmp_path / "other", "w")
+    try:
+        monkeypatch.setenv("JOURNAL_STREAM", journal_stream_of(journal))
+        for stream, prefixed in ((journal, True), (other, False)):
+            h = setup_logging("info", stream=stream)
+            try:
+                logging.getLogger("edge.test").warning("camera gone")
+            finally:
+                logging.getLogger().removeHandler(h)
+            stream.flush()
+        assert (tmp_path / "journal").read_text() == "<4>edge.test: camera gone\n"
+        line = (tmp_path / "other").read_text()
+        assert not line.startswith("<") and line.rstrip().endswith("WARNING edge.test: camera gone")
+        monkeypatch.delenv("JOURNAL_STREAM")
+        assert setup_logging("info", stream=journal).formatter.__class__.__name__ != "SyslogPrefixFormatter"
+    finally:
+        logging.getLogger().handlers[:] = [h for h in logging.getLogger().handlers
+                                           if not getattr(h, "_edge_cli", False)]
+        journal.close()
+        other.close()
 
 
 def test_logs_carry_syslog_priority_prefixes():
@@ -223,6 +253,7 @@ threads = 1
     env = {**os.environ, "NOTIFY_SOCKET": fake.name, "WATCHDOG_USEC": "2000000", "PYTHONUNBUFFERED": "1"}
     log_path = tmp_path / "daemon.log"
     with open(log_path, "w") as log_file:
+        env["JOURNAL_STREAM"] = journal_stream_of(log_file)  # as systemd: stderr is "the journal"
         proc = subprocess.Popen([sys.executable, "-m", "edge.daemon", "-c", str(cfg)], env=env,
                                 stdout=log_file, stderr=subprocess.STDOUT)
     env_watchdog_pid = proc.pid  # noqa: F841  (WATCHDOG_PID unset: the interval applies to the child)
@@ -380,7 +411,7 @@ def test_auto_buffer_grows_on_drops_up_to_the_cap_and_a_fixed_one_never():
 
 @pytest.mark.slow
 @pytest.mark.parametrize("case", ["dead camera", "corrupt model"])
-def test_start_up_failures_exit_1_with_one_line(tmp_path, model_path, case):
+def test_start_up_failures_exit_with_one_line(tmp_path, model_path, case):
     model = model_path
     source = str(REPO / "edge" / "samples" / "text_sign.mp4")
     if case == "dead camera":
@@ -400,11 +431,15 @@ root = "{tmp_path / 'outbox'}"
 [service]
 status_file = "{tmp_path / 'status.json'}"
 """)
-    r = subprocess.run([sys.executable, "-m", "edge.daemon", "-c", str(cfg)], capture_output=True, text=True,
-                       timeout=60)
-    assert r.returncode == 1
-    errors = [line for line in r.stdout.splitlines() if line.startswith("<3>")]
-    assert len(errors) == 1, r.stdout + r.stderr
+    journal = tmp_path / "journal.log"
+    with open(journal, "w") as stderr:
+        env = {**os.environ, "JOURNAL_STREAM": journal_stream_of(stderr)}
+        r = subprocess.run([sys.executable, "-m", "edge.daemon", "-c", str(cfg)], stdout=subprocess.PIPE,
+                           stderr=stderr, text=True, timeout=60, env=env)
+    logged = journal.read_text()
+    assert r.returncode == (3 if case == "dead camera" else 2), logged  # runtime failure / bad input
+    errors = [line for line in logged.splitlines() if line.startswith("<3>")]
+    assert len(errors) == 1 and "Traceback" not in logged, logged
     want = "/dev/video97 does not exist" if case == "dead camera" else "cannot load model"
     assert want in errors[0]
 

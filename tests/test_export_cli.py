@@ -52,8 +52,11 @@ def work(tmp_path_factory):
 
 
 def _one_line_error(capsys, *words):
-    err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1, err
+    lines = capsys.readouterr().err.strip().splitlines()
+    # progress lines may come first (stderr); the error is one line, the last, and no traceback
+    assert [line for line in lines if ": error:" in line] == lines[-1:], lines
+    assert not any("Traceback" in line for line in lines)
+    err = lines[-1]
     assert err.startswith("edge-export: error:")
     for w in words:
         assert w in err, err
@@ -65,7 +68,7 @@ def int8_run(work):
     out = work["root"] / "out-int8"
     rc = main([str(work["ckpt"]), "-o", str(out), "--int8", "--selu", "exact", "--calib", str(work["calib"]),
                "--calib-count", "4", "--val", str(work["val"]), "--val-ids", "1-2", "--input-size", SIZE,
-               "--latency-runs", "10"])
+               "--runs", "10"])
     return rc, out
 
 
@@ -133,9 +136,9 @@ def test_accuracy_gate_failure_exits_nonzero_and_keeps_the_report(work, int8_run
     excluded = work.get("suggested") or []
     rc = main([str(work["ckpt"]), "-o", str(out), "--int8", "--selu", "exact", "--calib", str(work["calib"]),
                "--calib-count", "2", "--val", str(work["val"]), "--val-ids", "1-2", "--input-size", SIZE,
-               "--latency-runs", "10", "--max-iou-drop", "-1000", "--exclude-nodes", ",".join(excluded),
+               "--runs", "10", "--max-iou-drop", "-1000", "--exclude-nodes", ",".join(excluded),
                "--auto-exclude", "0"])
-    assert rc == 3
+    assert rc == 1  # a gate failed (docs/cli.md)
     _one_line_error(capsys, "accuracy gate failed", "--max-iou-drop")
     rep = json.loads((out / "export-report.json").read_text())
     assert rep["gates_passed"] is False and rep["accuracy"]["passed"] is False
@@ -153,8 +156,8 @@ def test_auto_exclude_keeps_the_most_sensitive_nodes_fp32_until_the_gate_passes_
     out = work["root"] / "out-auto"
     rc = main([str(work["ckpt"]), "-o", str(out), "--int8", "--selu", "exact", "--calib", str(work["calib"]),
                "--calib-count", "4", "--val", str(work["val"]), "--val-ids", "1-2", "--input-size", SIZE,
-               "--latency-runs", "10", "--max-iou-drop", "-1000", "--auto-exclude", "2"])
-    assert rc == 3
+               "--runs", "10", "--max-iou-drop", "-1000", "--auto-exclude", "2"])
+    assert rc == 1  # a gate failed (docs/cli.md)
     _one_line_error(capsys, "accuracy gate failed", "--auto-exclude 2 tried 2 node(s) in FP32")
     rep = json.loads((out / "export-report.json").read_text())
     ae = rep["int8"]["auto_exclude"]
@@ -180,7 +183,7 @@ def test_approx_selu_turns_every_selu_island_into_a_uint8_lookup(work, int8_run)
     out = work["root"] / "out-approx"
     rc = main([str(work["ckpt"]), "-o", str(out), "--int8", "--selu", "approx", "--calib", str(work["calib"]),
                "--calib-count", "4", "--val", str(work["val"]), "--val-ids", "1-2", "--input-size", SIZE,
-               "--latency-runs", "10", "--max-iou-drop", "100"])
+               "--runs", "10", "--max-iou-drop", "100"])
     assert rc == 0
     rep = json.loads((out / "export-report.json").read_text())
     before = json.loads((work["root"] / "out-int8" / "export-report.json").read_text())["coverage"]
@@ -200,7 +203,7 @@ def test_approx_selu_turns_every_selu_island_into_a_uint8_lookup(work, int8_run)
 def test_selu_auto_takes_the_approximation_when_the_gate_accepts_it(work, int8_run):
     out = work["root"] / "out-auto-pass"
     rc = main([str(work["ckpt"]), "-o", str(out), "--int8", "--calib", str(work["calib"]), "--calib-count", "4",
-               "--val", str(work["val"]), "--val-ids", "1-2", "--input-size", SIZE, "--latency-runs", "10",
+               "--val", str(work["val"]), "--val-ids", "1-2", "--input-size", SIZE, "--runs", "10",
                "--max-iou-drop", "100"])
     assert rc == 0
     rep = json.loads((out / "export-report.json").read_text())
@@ -214,9 +217,9 @@ def test_selu_auto_falls_back_to_exact_selu_before_excluding_nodes(work, int8_ru
     # An unreachable gate: auto first drops the SELU approximation, then keeps nodes FP32.
     out = work["root"] / "out-auto-fallback"
     rc = main([str(work["ckpt"]), "-o", str(out), "--int8", "--calib", str(work["calib"]), "--calib-count", "4",
-               "--val", str(work["val"]), "--val-ids", "1-2", "--input-size", SIZE, "--latency-runs", "10",
+               "--val", str(work["val"]), "--val-ids", "1-2", "--input-size", SIZE, "--runs", "10",
                "--max-iou-drop", "-1000", "--auto-exclude", "1"])
-    assert rc == 3
+    assert rc == 1  # a gate failed (docs/cli.md)
     _one_line_error(capsys, "accuracy gate failed")
     rep = json.loads((out / "export-report.json").read_text())
     attempts = rep["int8"]["auto_exclude"]["attempts"]
@@ -232,10 +235,16 @@ def test_selu_auto_falls_back_to_exact_selu_before_excluding_nodes(work, int8_ru
 def test_selu_auto_without_validation_keeps_selu_exact(work, tmp_path, capsys):
     out = tmp_path / "out-auto-noval"
     rc = main([str(work["ckpt"]), "-o", str(out), "--int8", "--calib", str(work["calib"]), "--calib-count", "2",
-               "--input-size", SIZE, "--latency-runs", "10"])
+               "--input-size", SIZE, "--runs", "10"])
     assert rc == 0
-    assert "SELU kept exact" in capsys.readouterr().out
+    captured = capsys.readouterr()
+    assert "SELU kept exact" in captured.err
+    # the gate that did not run is "not run" everywhere, never "passed"
+    assert "gates: parity passed, INT8 accuracy not run (no --val folder given)" in captured.out
     rep = json.loads((out / "export-report.json").read_text())
+    assert rep["gates"] == {"parity": "passed", "int8_accuracy": "not run"} and rep["gates_passed"] is None
+    md = (out / "export-report.md").read_text()
+    assert "INT8 accuracy not run" in md and "all passed" not in md
     assert rep["int8"]["selu"] == "exact" and "selu_approximation" not in rep["int8"]
     assert rep["coverage"]["fp32_by_op"].get("Selu", 0) > 0
     q = onnx.load(str(out / "model.int8.onnx"))
@@ -246,7 +255,7 @@ def test_selu_auto_without_validation_keeps_selu_exact(work, tmp_path, capsys):
 def test_dynamic_batch_export_runs_any_batch(work):
     out = work["root"] / "out-dyn"
     assert main([str(work["ckpt"]), "-o", str(out), "--batch", "dynamic", "--input-size", SIZE,
-                 "--latency-runs", "10"]) == 0
+                 "--runs", "10"]) == 0
     s = make_session(out / "model.onnx")
     assert not isinstance(s.get_inputs()[0].shape[0], int)
     x = np.random.default_rng(1).random((3, 3, 64, 128), dtype=np.float32) - 0.5
@@ -259,14 +268,14 @@ def test_dynamic_batch_export_runs_any_batch(work):
 
 
 def test_missing_checkpoint(tmp_path, capsys):
-    assert main([str(tmp_path / "nope.pt"), "-o", str(tmp_path / "o")]) == 1
+    assert main([str(tmp_path / "nope.pt"), "-o", str(tmp_path / "o")]) == 2
     _one_line_error(capsys, "not found", "nope.pt")
 
 
 def test_corrupt_checkpoint(tmp_path, capsys):
     bad = tmp_path / "bad.pt"
     bad.write_bytes(b"\x00garbage\xff" * 100)
-    assert main([str(bad), "-o", str(tmp_path / "o")]) == 1
+    assert main([str(bad), "-o", str(tmp_path / "o")]) == 2
     _one_line_error(capsys, "bad.pt")
     assert not (tmp_path / "o" / "model.onnx").exists()
 
@@ -274,12 +283,12 @@ def test_corrupt_checkpoint(tmp_path, capsys):
 def test_unknown_architecture(tmp_path, capsys):
     p = tmp_path / "alien.pt"
     torch.save({"arch": "resnet50", "num_classes": 2, "model": {}}, p)
-    assert main([str(p), "-o", str(tmp_path / "o")]) == 1
+    assert main([str(p), "-o", str(tmp_path / "o")]) == 2
     _one_line_error(capsys, "unknown architecture", "resnet50", "mininet")
 
 
 def test_size_not_divisible_by_64(work, tmp_path, capsys):
-    assert main([str(work["ckpt"]), "-o", str(tmp_path / "o"), "--input-size", "500x256"]) == 1
+    assert main([str(work["ckpt"]), "-o", str(tmp_path / "o"), "--input-size", "500x256"]) == 2
     _one_line_error(capsys, "500x256", "not divisible by 64", "512x256")
 
 
@@ -295,8 +304,25 @@ def test_size_not_divisible_by_64(work, tmp_path, capsys):
 ])
 def test_bad_options_fail_with_one_line(work, tmp_path, capsys, args, words):
     rc = main([str(work["ckpt"]), "-o", str(tmp_path / "o"), "--input-size", SIZE, *args])
-    assert rc in (1, 2)
+    assert rc == 2
     _one_line_error(capsys, *words)
+
+
+@pytest.mark.parametrize("case", ["count 0", "corrupt video", "bad val folder"])
+def test_inputs_are_checked_before_the_slow_export(work, tmp_path, capsys, case):
+    """A bad calibration or validation input fails in one line before anything is exported."""
+    bad = tmp_path / "broken.mp4"
+    bad.write_bytes(b"\x00not a video" * 50)
+    extra = {"count 0": ["--calib", str(work["calib"]), "--calib-count", "0"],
+             "corrupt video": ["--calib", str(bad)],
+             "bad val folder": ["--calib", str(work["calib"]), "--val", str(tmp_path)]}[case]
+    out = tmp_path / "o"
+    assert main([str(work["ckpt"]), "-o", str(out), "--int8", "--input-size", SIZE, *extra]) == 2
+    err = capsys.readouterr().err.strip().splitlines()[-1]  # FFmpeg may add its own line first
+    assert err.startswith("edge-export: error:")
+    assert {"count 0": "--calib-count must be >= 1", "corrupt video": "cannot open calibration video",
+            "bad val folder": "not an ICDAR-2015-layout folder"}[case] in err
+    assert not (out / "model.onnx").exists()
 
 
 def test_calibration_folder_skips_held_out_validation_images(work):
@@ -328,6 +354,6 @@ def test_exported_model_carries_no_build_paths(int8_run):
 def test_output_folder_that_is_a_file(work, tmp_path, capsys):
     blocker = tmp_path / "out"
     blocker.write_text("not a folder")
-    assert main([str(work["ckpt"]), "-o", str(blocker), "--input-size", SIZE]) == 1
+    assert main([str(work["ckpt"]), "-o", str(blocker), "--input-size", SIZE]) == 2
     _one_line_error(capsys, str(blocker))
     assert blocker.read_text() == "not a folder"  # nothing overwritten

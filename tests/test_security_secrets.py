@@ -107,7 +107,7 @@ def test_daemon_refuses_to_start_with_a_readable_signing_key(tmp_path):
     key = secret_file(tmp_path / "mavlink-key", "00" * 32, mode=0o644)
     conf = _daemon_config(tmp_path, f'signing_key_file = "{key}"')
     r = run("-m", "edge.daemon", "--check-config", "--config", str(conf))
-    assert r.returncode == 1
+    assert r.returncode == 2  # bad input (docs/cli.md)
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and "signing_key_file" in lines[0] and f"chmod 600 {key}" in lines[0], r.stderr
     os.chmod(key, 0o600)
@@ -127,7 +127,7 @@ def test_daemon_refuses_a_readable_uplink_password_but_status_does_not_need_it(t
     conf = _daemon_config(tmp_path, uplink=f'transport = "mqtt"\n[uplink.settings]\nusername = "drone"\n'
                                            f'password_file = "{pw}"\n')
     r = run("-m", "edge.daemon", "--check-config", "--config", str(conf))
-    assert r.returncode == 1 and "[uplink]" in r.stderr and f"chmod 600 {pw}" in r.stderr, r.stderr
+    assert r.returncode == 2 and "[uplink]" in r.stderr and f"chmod 600 {pw}" in r.stderr, r.stderr
     from edge.daemon.config import load_config
 
     load_config(conf)  # `edge-daemon status` reads no secrets

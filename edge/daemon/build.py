@@ -5,7 +5,7 @@ target profile's ``threads``, else 2), pinned with the selector thread to ``[ser
 (default: the last ``threads`` CPUs this process may use, which leaves CPU 0 to capture,
 telemetry and the flight stack's helpers on a 4-core board).
 
-Every failure is a :class:`DaemonError` with a one-line reason (the CLI prints it and exits 1).
+Every failure is a :class:`DaemonError` with a one-line reason (the CLI logs it and exits 2 or 3).
 """
 
 from __future__ import annotations
@@ -31,7 +31,13 @@ AUTO_BUFFER_MAX_BYTES = 256 << 20   # frames held for the selector, at most (Mem
 
 
 class DaemonError(RuntimeError):
-    """Start-up failure with a one-line reason (the CLI prints it and exits 1)."""
+    """Start-up failure with a one-line reason. The CLI logs it and exits ``exit_code``: 3, a
+    runtime failure (a camera that does not open, an outbox that cannot be written), or 2 where
+    the input is bad (a model file that does not load) (docs/cli.md)."""
+
+    def __init__(self, message: str, exit_code: int = 3):
+        super().__init__(message)
+        self.exit_code = exit_code
 
 
 def resolve_threads(service) -> tuple[int, list[int], str]:
@@ -68,7 +74,7 @@ def load_segmenter(model: ModelSection, threads: int, cpus: list[int]):
         return Segmenter(model.path, intra_op_threads=threads, inter_op_threads=1, spinning=False,
                          target_class=model.target_class)
     except SegmenterError as e:
-        raise DaemonError(str(e)) from None
+        raise DaemonError(str(e), exit_code=2) from None
     finally:
         if saved is not None:
             os.sched_setaffinity(0, saved)

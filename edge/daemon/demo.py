@@ -119,18 +119,19 @@ def run_demo(model: Path, out: Path, seconds: float | None = None, video: Path =
     stdin is a terminal."""
     model = Path(model).resolve()
     if not model.is_file():
-        print(f"edge-daemon demo: model {model} does not exist", file=sys.stderr)
-        return 1
+        print(f"edge-daemon demo: error: model {model} does not exist", file=sys.stderr)
+        return 2
     out = Path(out).resolve()
     if any((out / d).exists() for d in ("outbox", "ground", "secrets")):
-        print(f"edge-daemon demo: {out} holds an earlier run; remove it or pick another --out", file=sys.stderr)
-        return 1
+        print(f"edge-daemon demo: error: {out} holds an earlier run; remove it or pick another -o/--out",
+              file=sys.stderr)
+        return 2
     out.mkdir(parents=True, exist_ok=True)
     try:
         ground = DemoGround(out).start()
     except (RuntimeError, OSError) as e:
-        print(f"edge-daemon demo: {e}", file=sys.stderr)
-        return 1
+        print(f"edge-daemon demo: error: {e}", file=sys.stderr)
+        return 3
     try:
         rc = _run(model, out, seconds, video, tlog, ground)
         print(f"\ndemo: the viewer (what reached the ground, on one page): {ground.viewer_url}", flush=True)
@@ -226,4 +227,4 @@ status_file = "{out / 'status.json'}"
           f"{len(rows)} keyframes at the ground ({kdir}), {left} left in the outbox, {len(captures)} "
           f"CAMERA_IMAGE_CAPTURED at the ground station, {status.get('camera', {}).get('dropped', '?')} frames "
           f"dropped, telemetry {status.get('telemetry', {}).get('link', '?')}; daemon exit code {rc}")
-    return 0 if rc == 0 else 1
+    return 0 if rc == 0 else 3

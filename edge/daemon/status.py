@@ -171,7 +171,8 @@ def _age(unix: float) -> str:
 
 
 def show_status(path: Path, as_json: bool) -> int:
-    """``edge-daemon status``: 0 while the daemon runs, 3 when it does not (the last state shown)."""
+    """``edge-daemon status``: 0 while the daemon runs, 3 when it does not (the last state shown),
+    2 for a status file that cannot be read."""
     try:
         raw = json.loads(path.read_text(encoding="utf-8"))
         s = DaemonStatus.from_dict(raw)
@@ -180,8 +181,8 @@ def show_status(path: Path, as_json: bool) -> int:
               file=sys.stderr)
         return 3
     except (OSError, json.JSONDecodeError, TypeError) as e:
-        print(f"edge-daemon: cannot read status {path}: {e}", file=sys.stderr)
-        return 1
+        print(f"edge-daemon: error: cannot read status {path}: {e}", file=sys.stderr)
+        return 2
     alive = s.alive()
     if as_json:
         raw["alive"] = alive
