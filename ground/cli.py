@@ -3,8 +3,8 @@
 Receivers: the HTTP server (ground.http) and the MQTT subscriber (ground.mqtt), both feeding one
 :class:`~ground.store.GroundStore`. Secrets are read first: a ground that would run with a
 readable key or token file refuses to start. Bad values get one line and exit 2. If a receiver's
-thread dies anyway, edge-ground exits 1, so systemd (Restart=on-failure) starts it again rather
-than it staying up and "ready" while it receives nothing.
+thread dies anyway, edge-ground exits 3 (a runtime failure, docs/cli.md), so systemd
+(Restart=on-failure) starts it again rather than it staying up and "ready" while it receives nothing.
 """
 
 from __future__ import annotations
@@ -17,6 +17,7 @@ import sqlite3
 import sys
 import threading
 
+from edge import cli
 from edge.outbox.transports.mqtt import MQTTSecurity
 from edge.security.secrets import SecretFileError
 from edge.security.tls import TLSConfigError, is_loopback, server_context
@@ -29,15 +30,9 @@ from .store import GroundStore
 from .viewer import VIEWER_PATH, Viewer
 from .viewer_auth import ViewerAuth
 
-__all__ = ["main"]
+__all__ = ["main", "build_parser"]
 
 log = logging.getLogger("ground")
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str):  # one line, not the usage block: journald shows it whole
-        print(f"{self.prog}: error: {message} (see {self.prog} --help)", file=sys.stderr)
-        sys.exit(2)
 
 
 class BadArgument(ValueError):
@@ -65,12 +60,13 @@ def _check_numbers(a: argparse.Namespace) -> None:
             raise BadArgument(f"{flag} must be a finite number {means}, got {value!r}")
 
 
-def main(argv: list[str] | None = None) -> int:
-    p = _Parser(prog="edge-ground", description="Receive keyframes from drones, store and ack them.")
-    p.add_argument("--root", required=True, help="directory to store keyframes in")
+def build_parser() -> cli.Parser:
+    p = cli.make_parser("edge-ground", "Receive keyframes from drones, store and ack them; serve the viewer.")
+    cli.add_out(p, "the store: the folder keyframes and their metadata are kept in (required)")
+    cli.add_alias(p, "--root", dest="out")  # the spelling before -o/--out
     p.add_argument("--http", metavar="HOST:PORT", help="serve HTTP POST /v1/keyframes here (port 0: any free port)")
     p.add_argument("--mqtt", metavar="HOST:PORT", help="subscribe to keyframes on this MQTT broker")
-    p.add_argument("--topic-prefix", default="edge")
+    p.add_argument("--topic-prefix", default="edge", help="MQTT topics are PREFIX/VEHICLE/keyframes/ID")
     p.add_argument("--client-id", default="edge-ground", help="MQTT client id (stable: the broker keeps its session)")
     h = p.add_argument_group("HTTP security (docs/security.md)")
     h.add_argument("--token-file", help="bearer tokens, one 'VEHICLE TOKEN' per line (chmod 600); required then")
@@ -103,9 +99,21 @@ def main(argv: list[str] | None = None) -> int:
     m.add_argument("--mqtt-key", help="... and its private key (chmod 600)")
     m.add_argument("--mqtt-username", help="broker login ...")
     m.add_argument("--mqtt-password-file", help="... with the password in this file (chmod 600)")
-    p.add_argument("-v", "--verbose", action="store_true")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = build_parser()
     a = p.parse_args(argv)
-    logging.basicConfig(level=logging.DEBUG if a.verbose else logging.INFO, format="edge-ground: %(message)s")
+    if a.out is None:
+        p.error("give the store folder: -o/--out DIR")
+    a.root = a.out
+    logging.basicConfig(level={-1: logging.WARNING, 0: logging.INFO, 1: logging.DEBUG}[a.verbosity],
+                        format="edge-ground: %(message)s")
+    return cli.run_command("edge-ground", lambda: _run(p, a))
+
+
+def _run(p: argparse.ArgumentParser, a: argparse.Namespace) -> int:
     if not a.http and not a.mqtt:
         p.error("give --http and/or --mqtt")
     if (a.tls_cert is None) != (a.tls_key is None):
@@ -174,7 +182,7 @@ def main(argv: list[str] | None = None) -> int:
         if dead:
             log.critical("%s receiver thread died (%s); exiting so that systemd restarts edge-ground",
                          " and ".join(dead), sub.died if sub is not None and "mqtt" in dead else "see above")
-            rc = 1
+            rc = cli.EXIT_RUNTIME
             break
     if server is not None:
         server.shutdown()

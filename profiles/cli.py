@@ -1,8 +1,9 @@
 """``edge-profile``: latency of FP32/INT8 ONNX models (and torch checkpoints, for reference) under
 each target's thread limit, written as report.json, report.md and report.html.
 
-Exit status: 0 all measured, 1 a regression against ``--baseline`` beyond ``--tolerance``,
-2 bad input or a model that could not be measured.
+Exit status (docs/cli.md): 0 all measured and every model fits every target's budgets, 1 a
+check failed (a missed latency, rate or memory budget, or a regression against ``--baseline``
+beyond ``--tolerance``), 2 bad input or a model that could not be loaded and measured.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ from datetime import datetime, timezone
 from importlib import metadata
 from pathlib import Path
 
+from edge import cli
 from edge.durable import write_atomic
 from edge.host_cpu import physical_core_cpus
 from profiles import hostinfo
@@ -38,8 +40,7 @@ TORCH_SUFFIXES = (".pt", ".pth")
 DEFAULT_RUNS = 100
 
 
-class UsageError(ValueError):
-    pass
+UsageError = cli.UsageError
 
 
 def _size(text: str) -> tuple[int, int]:
@@ -73,10 +74,11 @@ def _positive_float(text: str) -> float:
     return v
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="edge-profile",
-        description="Profile ONNX models (FP32/INT8) and torch checkpoints under target CPU thread limits.",
+def build_parser() -> cli.Parser:
+    p = cli.make_parser(
+        "edge-profile",
+        "Profile ONNX models (FP32/INT8) and torch checkpoints under target CPU thread limits; judge each "
+        "against the target's budgets. Exit 1 when a model misses a budget or regresses.",
         epilog=f"Targets: {', '.join(list_targets())} (edge/targets/*.toml), or a path to a .toml file.")
     p.add_argument("models", nargs="+", metavar="MODEL",
                    help=".onnx model, .pt/.pth checkpoint (torch reference), or an edge-export folder (its .onnx files)")
@@ -92,51 +94,38 @@ def build_parser() -> argparse.ArgumentParser:
                    help="runs of a separate profiled ORT session for the per-op breakdown (default 10, 0 = off)")
     p.add_argument("--input-size", type=_size, metavar="WxH",
                    help="input size (default: the model's metadata or fixed shape, else 512x256)")
-    p.add_argument("--out", default="profile-out", metavar="DIR", help="report folder (default profile-out)")
+    cli.add_out(p, "report folder (default profile-out)", default="profile-out")
     p.add_argument("--baseline", metavar="REPORT.json", help="compare with a saved report; exit 1 on a regression")
     p.add_argument("--tolerance", type=float, default=10.0, metavar="PCT",
                    help="allowed slow-down against the baseline, percent (default 10)")
     p.add_argument("--metric", choices=METRICS, default="p90", help="latency compared with the baseline (default p90)")
     p.add_argument("--spin", action="store_true", help="let ORT pool threads spin between runs (default off)")
     p.add_argument("--seed", type=int, default=0, help="seed of the random input (default 0)")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    cli.add_json(p, "the verdicts (model, target, latency, fits, headroom, mismatch)")
+    cli.add_alias(p, "--no-progress", dest="no_progress", action="store_true")  # now -q/--quiet
     return p
 
 
 class Progress:
-    """One line on a terminal (a bar redrawn in place), one line per job otherwise."""
+    """edge.cli.Progress by job: a bar over all jobs on a terminal, a line per job otherwise."""
 
     def __init__(self, total: int, enabled: bool):
-        self.total, self.enabled = total, enabled
-        self.tty = enabled and sys.stderr.isatty()
-        self.index, self.label, self.t0 = 0, "", time.monotonic()
+        self.bar = cli.Progress("edge-profile", total, enabled=enabled, unit="jobs done")
+        self.index, self.total = 0, total
 
     def start(self, index: int, label: str) -> None:
-        self.index, self.label = index, label
-        if self.enabled and not self.tty:
-            print(f"edge-profile: [{index + 1}/{self.total}] {label}", file=sys.stderr, flush=True)
-        self.update(0.0)
+        self.index = self.bar.done = index
+        self.bar.stage(f"[{index + 1}/{self.total}] {label}")
 
     def update(self, fraction: float) -> None:
-        if not self.tty:
-            return
-        done = (self.index + fraction) / self.total
-        width = 30
-        bar = "#" * int(done * width) + "." * (width - int(done * width))
-        line = f"\r[{bar}] {done * 100:3.0f}% {self.index + 1}/{self.total} {self.label} {time.monotonic() - self.t0:5.0f}s"
-        sys.stderr.write(line[:160].ljust(100))
-        sys.stderr.flush()
+        if self.bar.tty:
+            self.bar.update(self.index + fraction)
 
     def message(self, text: str) -> None:
-        if self.tty:
-            sys.stderr.write("\r" + " " * 100 + "\r")
-        print(text, file=sys.stderr, flush=True)
-        self.update(0.0)
+        self.bar.message(text)
 
     def close(self) -> None:
-        if self.tty:
-            sys.stderr.write("\n")
-            sys.stderr.flush()
+        self.bar.close()
 
 
 def _sha256(path: Path) -> str:
@@ -305,7 +294,7 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
     # Rounds interleave the measurements (A B C, A B C, ...) so that load drifting on a shared
     # machine hits every model alike: ratios measured side by side, not one after the other.
     rounds = args.rounds
-    progress = Progress(len(unique) * rounds, not args.no_progress)
+    progress = Progress(len(unique) * rounds, not (args.no_progress or args.verbosity < 0))
     measured: dict[tuple, tuple[int, dict]] = {}
     for rnd in range(rounds):
         for i, (key, u) in enumerate(unique.items()):
@@ -349,6 +338,9 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
         row = {**base, "error": None, "precision": r.pop("precision"), "model_sha256": hashes[p], **r,
                "latency_ms": stats, "latencies_ms": lat, "throughput_fps": stats["n"] / r["wall_s"]}
         row["verdict"] = budget_verdict(row, t.to_dict())
+        mismatch = mismatch_notes(t, host, row)
+        if mismatch:
+            row["verdict"]["mismatch"] = mismatch
         results.append(row)
 
     env["after"] = hostinfo.dynamic_state()
@@ -401,32 +393,58 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
     except OSError as e:
         raise UsageError(f"{out}: cannot write the reports: {e.strerror or e}") from None
 
-    print(md.split("## Budget verdict per target")[0].split("## Headline", 1)[1].strip())
-    for w in warnings:
-        print(f"warning: {w}", file=sys.stderr)
-    print(f"\nreports: {out / 'report.json'}, {out / 'report.md'}, {out / 'report.html'}")
     failed = [r for r in results if r["error"]]
+    missed = [r for r in results if r.get("verdict") and not r["verdict"]["fits"]]
+    if args.json:
+        print(json.dumps({"reports": [str(out / f"report.{x}") for x in ("json", "md", "html")],
+                          "verdicts": [verdict_record(r) for r in results], "warnings": warnings}, indent=1))
+    else:
+        print(md.split("## Headline", 1)[1].split("## Emulation")[0].split("## Comparison")[0].strip())
+        print(f"\nreports: {out / 'report.json'}, {out / 'report.md'}, {out / 'report.html'}")
+    if args.verbosity >= 0:
+        for w in warnings:
+            print(f"edge-profile: warning: {w}", file=sys.stderr)
+    for r in missed:
+        print(f"edge-profile: {r['model_name']} on {r['target']} misses its budget: "
+              f"{', '.join(k for k, ok in r['verdict']['checks'].items() if not ok)}", file=sys.stderr)
     if report["comparison"]:
         regressions = [r for r in report["comparison"]["rows"] if r["status"] in ("regression", "failed")]
         for r in regressions:
             change = "failed" if r["change_pct"] is None else f"{r['change_pct']:+.1f} %"
             print(f"REGRESSION {r['key']}: {args.metric} {change} (tolerance {args.tolerance:g} %)", file=sys.stderr)
         if regressions:
-            return 1
-    return 2 if failed else 0
+            return cli.EXIT_CHECK_FAILED
+    if failed:
+        return cli.EXIT_USAGE
+    return cli.EXIT_CHECK_FAILED if missed else cli.EXIT_OK
+
+
+def mismatch_notes(t: Target, host: dict, row: dict) -> list[str]:
+    """Why a verdict on this host may not hold on the target: an INT8 model quantized with another
+    preset than the target's, or kernels of another ISA than the target's."""
+    notes = []
+    preset = (row.get("metadata") or {}).get("quantization_preset")
+    if row.get("precision") == "int8" and preset and preset != t.quantization_preset:
+        notes.append(f"model quantized with preset {preset}, the target's preset is {t.quantization_preset}")
+    if not t.is_host and (host.get("arch") != t.arch or host.get("isa_tier") != t.isa_tier):
+        notes.append(f"measured with {host.get('arch')}/{host.get('isa_tier')} kernels, the target runs "
+                     f"{t.arch}/{t.isa_tier}")
+    return notes
+
+
+def verdict_record(r: dict) -> dict:
+    v = r.get("verdict") or {}
+    lat = r.get("latency_ms") or {}
+    return {"model": r["model_name"], "precision": r.get("precision"), "target": r["target"],
+            "emulated": r["emulated"], "error": r.get("error"), "p50_ms": lat.get("p50"), "p90_ms": lat.get("p90"),
+            "fits": v.get("fits"), "checks": v.get("checks"), "headroom_ms": v.get("headroom_ms"),
+            "thread_share": v.get("thread_share"), "mismatch": v.get("mismatch", [])}
 
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     args = build_parser().parse_args(argv)
-    try:
-        return run(args, argv)
-    except (UsageError, TargetError, ReportError) as e:
-        print(f"edge-profile: error: {e}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("edge-profile: interrupted", file=sys.stderr)
-        return 130
+    return cli.run_command("edge-profile", lambda: run(args, argv), usage=(TargetError, ReportError))
 
 
 if __name__ == "__main__":

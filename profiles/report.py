@@ -127,9 +127,10 @@ def _ms(v: float | None) -> str:
 def _verdict_text(v: dict | None) -> str:
     if not v:
         return "–"
-    if v["fits"]:
-        return "fits"
-    return "no: " + ", ".join(k for k, ok in v["checks"].items() if not ok)
+    text = "fits" if v["fits"] else "no: " + ", ".join(k for k, ok in v["checks"].items() if not ok)
+    if v.get("mismatch"):  # the verdict is this host's, and the model or kernels are not the target's
+        text += " (mismatch: " + "; ".join(v["mismatch"]) + ")"
+    return text
 
 
 HEADLINE_COLUMNS = ("model", "prec", "target", "run", "thr", "emul", "p50", "p90", "p99", "max", "mean±std", "N",

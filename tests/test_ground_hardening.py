@@ -208,7 +208,7 @@ def test_a_receiver_thread_that_dies_anyway_makes_edge_ground_exit_1(tmp_path, m
         signal.signal(signal.SIGTERM, signal.SIG_DFL)
         signal.signal(signal.SIGINT, signal.default_int_handler)
         broker.stop()
-    assert rc == 1
+    assert rc == 3  # a runtime failure (docs/cli.md): systemd restarts it
 
 
 # -- HTTP --------------------------------------------------------------------------------------

@@ -70,8 +70,14 @@ def e2e(models, tmp_path_factory):
     return {"rc": rc, "out": out, "stdout": so.getvalue(), "stderr": err.getvalue(), "models": models}
 
 
+def budget_rc(report_json) -> int:
+    """The exit status the verdicts call for: 1 when a model misses a target's budget (docs/cli.md)."""
+    results = load_report(report_json)["results"]
+    return 1 if any(r.get("verdict") and not r["verdict"]["fits"] for r in results) else 0
+
+
 def test_reports_written_and_valid(e2e):
-    assert e2e["rc"] == 0, e2e["stderr"]
+    assert e2e["rc"] == budget_rc(e2e["out"] / "report.json"), e2e["stderr"]
     out = e2e["out"]
     report = load_report(out / "report.json")  # validates against the schema
     results = report["results"]
@@ -176,14 +182,14 @@ def test_baseline_regression_exits_nonzero(e2e, tmp_path, capsys):
     slow = _scaled_baseline(e2e["out"] / "report.json", 10.0, tmp_path / "slow.json")
     rc = main([str(e2e["models"]["fp32"]), "--target", "host-2t", "--out", str(tmp_path / "b"),
                "--baseline", str(slow), *FAST])
-    assert rc == 0
+    assert rc == budget_rc(tmp_path / "b" / "report.json")
     assert "improved" in (tmp_path / "b" / "report.md").read_text()
 
 
 def test_duration_mode_and_spin(models, tmp_path, capsys):
     rc = main([str(models["fp32"]), "--target", "host-2t", "--duration", "0.3", "--warmup", "0",
                "--profile-runs", "0", "--spin", "--no-progress", "--out", str(tmp_path)])
-    assert rc == 0, capsys.readouterr().err
+    assert rc == budget_rc(tmp_path / "report.json"), capsys.readouterr().err
     r = load_report(tmp_path / "report.json")
     res = r["results"][0]
     assert res["wall_s"] >= 0.3 and res["latency_ms"]["n"] >= 1 and res["op_profile"] is None
@@ -195,7 +201,7 @@ def test_rounds_interleave_models_and_merge_into_one_measurement(models, tmp_pat
     rc = main([str(models["fp32"]), str(models["int8"]), "--target", "host-2t", "--runs", "3", "--rounds", "2",
                "--warmup", "0", "--profile-runs", "1", "--out", str(tmp_path)])
     err = capsys.readouterr().err
-    assert rc == 0, err
+    assert rc == budget_rc(tmp_path / "report.json"), err
     order = re.findall(r"\] (mininet-\w+)\.onnx for host-2t \(round (\d)/2\)", err)
     assert order == [("mininet-fp32", "1"), ("mininet-int8", "1"), ("mininet-fp32", "2"), ("mininet-int8", "2")]
     report = load_report(tmp_path / "report.json")
@@ -210,7 +216,7 @@ def test_rounds_interleave_models_and_merge_into_one_measurement(models, tmp_pat
 def test_torch_reference_runs_under_the_target_isa(models, tmp_path, capsys):
     rc = main([str(models["ckpt"]), "--target", "nuc-i5-6260u", "--runs", "3", "--warmup", "0",
                "--no-progress", "--out", str(tmp_path)])
-    assert rc == 0, capsys.readouterr().err
+    assert rc == budget_rc(tmp_path / "report.json"), capsys.readouterr().err
     res = load_report(tmp_path / "report.json")["results"][0]
     assert res["kind"] == "torch" and res["precision"] == "fp32" and res["input"]["shape"] == [1, 3, H, W]
     s = res["session"]
@@ -273,7 +279,7 @@ def test_throttle_counters_that_move_are_warned_about(models, tmp_path, monkeypa
     monkeypatch.setattr(hostinfo, "throttle_counters", lambda: next(calls))
     rc = main([str(models["fp32"]), "--target", "host-2t", "--runs", "2", "--warmup", "0", "--profile-runs", "0",
                "--no-progress", "--out", str(tmp_path)])
-    assert rc == 0
+    assert rc == budget_rc(tmp_path / "report.json")
     assert "thermal throttling happened during the run (3 events" in capsys.readouterr().err
     report = load_report(tmp_path / "report.json")
     assert report["environment"]["throttle_delta"] == {"cpu0/core_throttle_count": 3}

@@ -1,8 +1,9 @@
 """edge-queue: look at and manage the outbox by hand (ls | stats | drain | purge | recover).
 
 ``ls`` and ``stats`` only read (no lock, no recovery pass, nothing created; a disagreement between
-files and index is reported, not fixed). Exit codes: 0 ok, 1 drain timed out, 2 bad input or an
-outbox error, 3 corrupt index (run ``recover``), 4 disk full (free space; the data is intact).
+files and index is reported, not fixed). Exit codes (docs/cli.md): 0 ok, 1 drain timed out, 2 bad
+input or no outbox there, 3 a runtime failure: a corrupt index (run ``recover``) or a full disk (free
+space; the data is intact), the line says which.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
+from .. import cli
 from ..tomlfile import read_toml
 from .queue import Outbox
 from .records import OutboxConfig, OutboxCorrupt, OutboxDiskFull, OutboxError
@@ -33,8 +35,8 @@ def _load_config(path: str | None) -> dict[str, Any]:
 
 def _outbox_config(a: argparse.Namespace, conf: dict[str, Any]) -> OutboxConfig:
     section = dict(conf.get("outbox", {}))
-    if a.root:
-        section["root"] = a.root
+    if a.out:
+        section["root"] = a.out
     section.setdefault("root", DEFAULT_ROOT)
     return OutboxConfig.from_dict(section)
 
@@ -124,38 +126,50 @@ def cmd_purge(box: Outbox, a: argparse.Namespace, conf: dict[str, Any]) -> int:
     return 0
 
 
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="edge-queue", description="Inspect and manage the keyframe outbox.")
-    p.add_argument("--root", help=f"outbox directory (default: outbox.root from --config, else {DEFAULT_ROOT})")
-    p.add_argument("--config", help="TOML file with [outbox], [uplink], [mqtt], [http], [spool] sections")
-    sub = p.add_subparsers(dest="cmd", required=True)
-    s = sub.add_parser("ls", help="list items in send order")
-    s.add_argument("--limit", type=int, default=None)
-    s.add_argument("--json", action="store_true")
-    s = sub.add_parser("stats", help="counts, bytes, totals")
-    s.add_argument("--json", action="store_true")
-    s = sub.add_parser("drain", help="send everything now through one transport, then exit")
+def build_parser() -> cli.Parser:
+    p = cli.make_parser("edge-queue", "Inspect and manage the keyframe outbox (the daemon's durable outbound queue).")
+    cli.add_out(p, f"the outbox folder (default: outbox.root from --config, else {DEFAULT_ROOT})")
+    cli.add_alias(p, "--root", dest="out")  # the spelling before -o/--out
+    cli.add_config(p, "TOML file with [outbox], [uplink], [mqtt], [http], [spool] sections (the daemon's config)")
+    sub = p.add_subparsers(dest="cmd", required=True, metavar="COMMAND", parser_class=cli.Parser)
+    s = sub.add_parser("ls", help="list items in send order", description="List the queued items, best first.")
+    s.add_argument("--limit", type=int, default=None, help="at most this many items (default: all)")
+    cli.add_json(s, "the items")
+    s = sub.add_parser("stats", help="counts, bytes, totals", description="Counts, bytes and lifetime totals.")
+    cli.add_json(s, "the statistics")
+    s = sub.add_parser("drain", help="send everything now through one transport, then exit",
+                       description="Send every item now, then exit: 0 all acked, 1 the timeout came first.")
     g = s.add_mutually_exclusive_group()
-    g.add_argument("--mqtt", metavar="HOST:PORT")
-    g.add_argument("--http", metavar="URL")
-    g.add_argument("--spool", metavar="DIR")
+    g.add_argument("--mqtt", metavar="HOST:PORT", help="to this MQTT broker")
+    g.add_argument("--http", metavar="URL", help="to this edge-ground HTTP receiver")
+    g.add_argument("--spool", metavar="DIR", help="into this folder (a sneakernet or a mounted share)")
     s.add_argument("--rate", type=float, help="budget in bytes/s (default: uplink.rate_bytes_s)")
     s.add_argument("--burst", type=int, help="burst in bytes (default: uplink.burst_bytes)")
     s.add_argument("--timeout", type=float, default=60.0, help="give up after this many seconds (exit 1)")
-    s = sub.add_parser("purge", help="delete items unsent")
-    s.add_argument("--all", action="store_true")
-    s.add_argument("--id", nargs="+")
-    s.add_argument("--below", type=float, metavar="PRIORITY")
+    s = sub.add_parser("purge", help="delete items unsent", description="Delete items without sending them.")
+    s.add_argument("--all", action="store_true", help="every item")
+    s.add_argument("--id", nargs="+", help="these item ids")
+    s.add_argument("--below", type=float, metavar="PRIORITY", help="items whose priority is below PRIORITY")
     sub.add_parser("recover", help="rebuild a corrupt index from the item files (the old index is kept aside;"
-                                   " refused while the daemon runs)")
+                                   " refused while the daemon runs)",
+                   description="Rebuild a corrupt index from the item files; the old index is kept aside.")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = build_parser()
     a = p.parse_args(argv)
-    logging.basicConfig(level=logging.WARNING, format="edge-queue: %(message)s")
+    logging.basicConfig(level=logging.DEBUG if a.verbosity > 0 else logging.WARNING, format="edge-queue: %(message)s")
+    return cli.run_command("edge-queue", lambda: _run(a))
+
+
+def _run(a: argparse.Namespace) -> int:
     try:
         conf = _load_config(a.config)
         cfg = _outbox_config(a, conf)
         if not Path(cfg.root, "items").is_dir():
             # Every command works on an outbox that exists: a mistyped --root must not create one.
-            raise OutboxError(f"outbox: no outbox at {cfg.root} (no items/ directory); check --root or"
+            raise OutboxError(f"outbox: no outbox at {cfg.root} (no items/ directory); check -o/--out or"
                               " outbox.root in --config")
         if a.cmd == "recover":
             box, kept = Outbox.rebuild(cfg)
@@ -171,16 +185,16 @@ def main(argv: list[str] | None = None) -> int:
                 pending = box.scan()
                 if pending.line():
                     print(f"edge-queue: note: files and index disagree: {pending.line()}; the daemon reconciles"
-                          f" them when it starts (or run: edge-queue --root {cfg.root} recover)", file=sys.stderr)
+                          f" them when it starts (or run: edge-queue --out {cfg.root} recover)", file=sys.stderr)
                 return rc
         with Outbox(cfg) as box:
             return {"drain": cmd_drain, "purge": cmd_purge}[a.cmd](box, a, conf)
     except OutboxCorrupt as e:
         print(f"edge-queue: error: {e}", file=sys.stderr)
-        return 3
+        return cli.EXIT_RUNTIME
     except OutboxDiskFull as e:
         print(f"edge-queue: error: {e}", file=sys.stderr)
-        return 4
+        return cli.EXIT_RUNTIME
     except (OutboxError, ValueError) as e:
         print(f"edge-queue: error: {e}", file=sys.stderr)
         return 2

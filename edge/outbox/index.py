@@ -94,7 +94,7 @@ class Index:
             if int(version) != SCHEMA_VERSION:
                 raise OutboxError(f"outbox: index {self.db_path} has schema version {version}; this version of"
                                   f" edge reads {SCHEMA_VERSION} (upgrade edge, or set the index aside with"
-                                  f" edge-queue recover --root {self.root})")
+                                  f" edge-queue --out {self.root} recover)")
             return db
         except (sqlite3.Error, OutboxError) as e:
             if db is not None:
@@ -126,7 +126,7 @@ class Index:
                                f" (check that {self.root} is writable)")
         return OutboxCorrupt(
             f"outbox: index {self.db_path} is unreadable ({e}); the item files in {self.items_dir} are untouched;"
-            f" rebuild the index with: edge-queue recover --root {self.root}"
+            f" rebuild the index with: edge-queue --out {self.root} recover"
         )
 
     def _free_bytes_quiet(self) -> int | str:

@@ -70,7 +70,7 @@ class Outbox(Index, Recovery, Eviction):
         self._db = None  # type: ignore[assignment]
         if readonly:
             if not self.items_dir.is_dir():
-                raise OutboxError(f"outbox: no outbox at {self.root} (no {self.items_dir}); check --root")
+                raise OutboxError(f"outbox: no outbox at {self.root} (no {self.items_dir}); check edge-queue -o/--out")
             self._db = self._connect(readonly=True)
             return
         try:

@@ -213,7 +213,7 @@ class Recovery:
         old index was kept as ("" when there was none)."""
         root = Path(config.root)
         if not (root / "items").is_dir():
-            raise OutboxError(f"outbox: no outbox at {root} (no items/ directory); check --root")
+            raise OutboxError(f"outbox: no outbox at {root} (no items/ directory); check edge-queue -o/--out")
         lock_fd = lock_outbox(root)
         if lock_fd is None:
             raise OutboxError(f"outbox: {root} is in use by another process (the daemon?); stop it first"

@@ -16,11 +16,14 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import sys
 import time
 from pathlib import Path
 
 import cv2
+
+from edge import cli
 
 from edge.keyframes import (
     BRIGHTNESS_SCORES,
@@ -39,35 +42,61 @@ from edge.replay.source import SourceError, open_recording
 __all__ = ["main", "build_parser"]
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="edge-replay", description="Keyframe selection on a recorded flight.")
+PROG = "edge-replay"
+
+
+def _number(kind, lo=None, hi=None, lo_open=False, hi_open=False):
+    """An argparse type: a finite ``kind`` within [lo, hi] (open ends where asked)."""
+    def parse(text: str):
+        try:
+            v = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+        if v != v or v in (float("inf"), float("-inf")) or \
+                (lo is not None and (v <= lo if lo_open else v < lo)) or \
+                (hi is not None and (v >= hi if hi_open else v > hi)):
+            lo_s = "" if lo is None else f"{'>' if lo_open else '>='} {lo:g}"
+            hi_s = "" if hi is None else f"{'<' if hi_open else '<='} {hi:g}"
+            raise argparse.ArgumentTypeError(f"must be {' and '.join(x for x in (lo_s, hi_s) if x)}, got {text}")
+        return v
+    parse.__name__ = kind.__name__
+    return parse
+
+
+def build_parser() -> cli.Parser:
+    p = cli.make_parser(PROG, "Keyframe selection on a recorded flight (the daemon's code path, offline), "
+                              "with a report and an optional evaluation of the modes.")
     p.add_argument("source", help="video file, or a folder of images (EuRoC/ASL layout understood)")
     p.add_argument("--model", help="segmentation model (.onnx); needed by modes semantic and full")
-    p.add_argument("--out", required=True, help="output folder")
+    cli.add_out(p, "output folder (required)")
     p.add_argument("--tlog", help="MAVLink telemetry log of the flight: poses for the frames")
     p.add_argument("--time-offset", type=float, default=0.0,
                    help="seconds into the tlog at which the video starts (default 0)")
-    p.add_argument("--mode", choices=MODES, default="full")
+    p.add_argument("--mode", choices=MODES, default="full",
+                   help="what picks the keyframe in each window: base (the V-SLAM trigger's own frame), quality "
+                        "(sharpness and brightness), semantic (text), full (quality and text, the paper's)")
     p.add_argument("--trigger", choices=("visual", "pose", "both"), default="visual",
                    help="base keyframe trigger (pose needs --tlog)")
     p.add_argument("--rule", choices=VISUAL_RULES, default="orb-slam2",
                    help="visual trigger: orb-slam2 (ORB-SLAM2's NeedNewKeyFrame, the default) or timer (also a "
                         "keyframe every fps frames while tracking holds)")
-    p.add_argument("--t-min", type=float, default=0.15, help="pose trigger: metres since the last keyframe")
-    p.add_argument("--r-min", type=float, default=0.15, help="pose trigger: radians since the last keyframe")
-    p.add_argument("--fps", type=float, help="frame rate (default: the video's, EuRoC's stamps, or 25)")
-    p.add_argument("--max-window", type=int, default=30, help="frames held and cap on a candidate window")
-    p.add_argument("--border", type=float, default=0.05, help="border band for the semantic score (fraction)")
+    p.add_argument("--t-min", type=_number(float, 0), default=0.15, help="pose trigger: metres since the last keyframe")
+    p.add_argument("--r-min", type=_number(float, 0), default=0.15, help="pose trigger: radians since the last keyframe")
+    p.add_argument("--fps", type=_number(float, 0, lo_open=True),
+                   help="frame rate (default: the video's, EuRoC's stamps, or 25)")
+    p.add_argument("--max-window", type=_number(int, 1), default=30, help="frames held and cap on a candidate window")
+    p.add_argument("--border", type=_number(float, 0, 0.5, hi_open=True), default=0.05,
+                   help="border band for the semantic score, a fraction of each side in [0, 0.5)")
     p.add_argument("--paper-window", action="store_true",
                    help="let every frame of the candidate window compete, as the paper does, also those "
                         "that look more like the last selected keyframe than like the base one")
     p.add_argument("--brightness", choices=BRIGHTNESS_SCORES, default=DEFAULT_BRIGHTNESS,
                    help="brightness score: exposure (mean lightness only, the default) or eq3 (the paper's "
                         "formula, which also marks contrast down)")
-    p.add_argument("--threads", type=int, default=2, help="ONNX Runtime intra-op threads (spinning off)")
+    p.add_argument("--threads", type=_number(int, 1), default=2, help="ONNX Runtime intra-op threads (spinning off)")
     p.add_argument("--realtime", action="store_true", help="deliver frames at the recording's own rate")
-    p.add_argument("--limit", type=int, help="stop after this many frames")
-    p.add_argument("--jpeg-quality", type=int, default=90)
+    p.add_argument("--limit", type=_number(int, 1), help="stop after this many frames (default: all)")
+    p.add_argument("--jpeg-quality", type=_number(int, 1, 100), default=90, help="quality of the keyframe JPEGs")
     p.add_argument("--eval", action="store_true",
                    help="also evaluate all modes at equal budgets: words read and ORB place recognition")
     p.add_argument("--reader", choices=READERS,
@@ -80,17 +109,24 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ocr-cache", metavar="FILE",
                    help="eval: keep the words read per frame in FILE and reuse them on the next run")
     p.add_argument("--budgets", default="100,50,20", help="keyframe budgets in %% of the base count")
-    p.add_argument("--query-every", type=int, default=10, help="eval: hold back every N-th frame as a place query")
-    p.add_argument("--folds", type=int, default=1,
+    p.add_argument("--query-every", type=_number(int, 2), default=10,
+                   help="eval: hold back every N-th frame as a place query")
+    p.add_argument("--folds", type=_number(int, 1), default=1,
                    help="eval: repeat with this many disjoint held-back query sets (up to --query-every: "
                         "every frame a query once) and pool them")
     p.add_argument("--no-ocr", action="store_true", help="eval: skip the text part")
+    cli.add_json(p, "the run's summary (summary.json)")
     return p
 
 
 def _fail(msg: str) -> int:
-    print(f"edge-replay: error: {msg}", file=sys.stderr)
-    return 2
+    return cli.fail(PROG, msg, cli.EXIT_USAGE)
+
+
+def _flag_names(message: str) -> str:
+    """``max_window must be > 0`` -> ``--max-window must be > 0``: say it as the user typed it."""
+    return re.sub(r"\b(max_window|border|fps|mode|trigger|brightness)\b", lambda m: "--" + m.group(1).replace("_", "-"),
+                  message)
 
 
 def _words(arg: str | None) -> list[str] | None:
@@ -102,9 +138,27 @@ def _words(arg: str | None) -> list[str] | None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    cv2.setNumThreads(1)  # small per-frame images: OpenCV's worker threads only add overhead
+    p = build_parser()
+    args = p.parse_args(argv)
+    if args.out is None:
+        p.error("give the output folder: -o/--out DIR")
+    if args.folds > args.query_every:
+        p.error(f"--folds {args.folds} is more than --query-every {args.query_every}")
+    return cli.run_command(PROG, lambda: _run(args))
 
+
+def _run(args: argparse.Namespace) -> int:
+    cv2.setNumThreads(1)  # small per-frame images: OpenCV's worker threads only add overhead
+    try:  # the selection settings first: they need no file
+        SelectorConfig(mode=args.mode, trigger=args.trigger, fps=args.fps or 25.0, max_window=args.max_window,
+                       border=args.border, visual=VisualTriggerConfig(rule=args.rule, max_frames=None),
+                       pose=PoseTriggerConfig(t_min=args.t_min, r_min=args.r_min),
+                       new_content_only=not args.paper_window, brightness=args.brightness).validate()
+        budgets = [float(b) for b in args.budgets.split(",") if b.strip()]
+        if not budgets or any(not 0 < b <= 100 for b in budgets):
+            raise ValueError(f"--budgets must be percentages in (0, 100], got {args.budgets!r}")
+    except ValueError as exc:
+        return _fail(_flag_names(str(exc)))
     try:
         rec = open_recording(args.source, args.fps)
     except SourceError as exc:
@@ -130,10 +184,9 @@ def main(argv: list[str] | None = None) -> int:
     elif args.trigger != "visual":
         return _fail(f"--trigger {args.trigger} needs --tlog")
     try:
-        budgets = [float(b) for b in args.budgets.split(",") if b.strip()]
         words = _words(args.words)
     except (ValueError, OSError) as exc:
-        return _fail(f"bad --budgets/--words: {exc}")
+        return _fail(f"bad --words: {exc}")
     ground_truth = None
     if args.ground_truth:
         from edge.evaluation.sweeps import read_ground_truth
@@ -152,8 +205,8 @@ def main(argv: list[str] | None = None) -> int:
 
         name = args.reader or default_reader()
         if name is None:
-            print("edge-replay: no text reader installed (pip install 'mininet-edge[eval]', or tesseract-ocr): "
-                  "text evaluation skipped", file=sys.stderr)
+            cli.warn(PROG, "no text reader installed (pip install 'mininet-edge[eval]', or tesseract-ocr): "
+                           "text evaluation skipped", args.verbosity)
         else:
             try:
                 reader = make_reader(name, threads=args.threads)
@@ -202,8 +255,12 @@ def main(argv: list[str] | None = None) -> int:
 
     source_index: list[int] = []
     n = 0
+    total = min(x for x in (rec.frame_count, args.limit) if x) if (rec.frame_count or args.limit) else None
+    bar = cli.Progress(PROG, total, enabled=args.verbosity >= 0, unit="frames")
+    bar.stage("selecting")
     try:
         for i, t, img in rec.frames(realtime=args.realtime, limit=args.limit):
+            bar.update(n)
             pose = poses.at(t, args.time_offset) if poses is not None else None
             source_index.append(i)
             emit(selector.push(img, t, pose, source_frame=i))
@@ -216,6 +273,8 @@ def main(argv: list[str] | None = None) -> int:
     except OSError as exc:
         return _fail(f"writing results to {out} failed: {exc} ({len(keyframes)} keyframes were saved)")
     finally:
+        bar.update(n)
+        bar.close()
         kf_file.close()
         frames_file.close()
     if n == 0:
@@ -250,7 +309,7 @@ def main(argv: list[str] | None = None) -> int:
         evaluation = evaluate_recording(
             keep, config, segmenter, budgets=budgets, words=words, words_of=words_of,
             query_every=args.query_every, ocr=reader is not None, reader=reader, read=read, folds=args.folds,
-            log=lambda m: print(m, file=sys.stderr),
+            log=(lambda m: print(m, file=sys.stderr)) if args.verbosity >= 0 else (lambda m: None),
         )
         if reader is not None:
             sheet_words = _keyframe_words(keyframes, keep, read, reader, words, words_of)
@@ -270,6 +329,9 @@ def main(argv: list[str] | None = None) -> int:
         write_html(out / "report.html", summary, keyframes, evaluation, words=sheet_words)
     except OSError as exc:
         return _fail(f"writing the report to {out} failed: {exc} (keyframes.jsonl and JPEGs are complete)")
+    if args.json:
+        print(json.dumps(summary, indent=1))
+        return cli.EXIT_OK
     print(f"{n} frames, {selector.base_count} base keyframes, {selector.selected_count} selected "
           f"({summary['selected_differs_from_base']} differ from base); "
           f"{summary['cpu_ms_per_frame']:.2f} ms CPU/frame; report: {out / 'report.html'}")

@@ -12,11 +12,12 @@ Nothing secret is printed. An existing file is never overwritten.
 
 from __future__ import annotations
 
-import argparse
+import json
 import os
 import secrets
 import sys
 
+from .. import cli
 from ..outbox.envelope import valid_name
 
 
@@ -38,49 +39,71 @@ def _append_private(path: str, line: str) -> None:
         f.write(line)
 
 
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="edge-keygen", description="Make MAVLink signing keys and uplink tokens.")
-    sub = p.add_subparsers(dest="what", required=True)
-    m = sub.add_parser("mavlink", help="a MAVLink 2 signing key (64 hex characters)")
-    m.add_argument("file")
+def build_parser() -> cli.Parser:
+    p = cli.make_parser("edge-keygen", "Make MAVLink signing keys and uplink tokens (chmod 600 from the first "
+                                       "byte; an existing file is never overwritten; nothing secret is printed).")
+    sub = p.add_subparsers(dest="what", required=True, metavar="KIND", parser_class=cli.Parser)
+    m = sub.add_parser("mavlink", help="a MAVLink 2 signing key (64 hex characters)",
+                       description="Write a random 32-byte MAVLink 2 signing key as 64 hex characters.")
+    m.add_argument("file", help="where to write the key (must not exist)")
     m.add_argument("--from-passphrase", action="store_true",
                    help="key = SHA-256(passphrase read from stdin), as MAVProxy `signing setup` does")
-    t = sub.add_parser("token", help="a bearer token for the HTTP uplink")
-    t.add_argument("file", help="the drone's token_file")
+    cli.add_json(m, "what was written")
+    t = sub.add_parser("token", help="a bearer token for the HTTP uplink",
+                       description="Write a random bearer token for the drone's [uplink.settings] token_file.")
+    t.add_argument("file", help="the drone's token_file (must not exist)")
     t.add_argument("--vehicle", required=True, help="the vehicle id (outbox.vehicle) the token is for")
     t.add_argument("--ground-file", help="append 'VEHICLE TOKEN' to this edge-ground --token-file")
-    a = p.parse_args(argv)
-    try:
-        if a.what == "mavlink":
-            if a.from_passphrase:
-                import hashlib
+    cli.add_json(t, "what was written")
+    return p
 
-                phrase = sys.stdin.readline().rstrip("\r\n")  # stdin, not argv: argv shows in `ps`
-                if len(phrase) < 8:
-                    p.error("the passphrase (on stdin) must be at least 8 characters")
-                key = hashlib.sha256(phrase.encode("utf-8")).digest()
-            else:
-                key = secrets.token_bytes(32)
-            _write_new(a.file, key.hex() + "\n")
-            print(f"edge-keygen: wrote a MAVLink signing key to {a.file} (mode 0600); set the same key on the "
-                  "autopilot, and [mavlink] signing_key_file to this file")
+
+def main(argv: list[str] | None = None) -> int:
+    p = build_parser()
+    a = p.parse_args(argv)
+
+    def body() -> int:
+        try:
+            return _run(p, a)
+        except FileExistsError:
+            raise cli.UsageError(f"{a.file} exists; not overwriting a secret") from None
+        except OSError as e:
+            raise cli.UsageError(str(e)) from None
+
+    return cli.run_command("edge-keygen", body)
+
+
+def _run(p, a) -> int:
+    if a.what == "mavlink":
+        if a.from_passphrase:
+            import hashlib
+
+            phrase = sys.stdin.readline().rstrip("\r\n")  # stdin, not argv: argv shows in `ps`
+            if len(phrase) < 8:
+                p.error("the passphrase (on stdin) must be at least 8 characters")
+            key = hashlib.sha256(phrase.encode("utf-8")).digest()
         else:
-            if not valid_name(a.vehicle):
-                p.error(f"--vehicle must be 1-64 of [A-Za-z0-9_.-], got {a.vehicle!r}")
-            token = secrets.token_urlsafe(32)
-            _write_new(a.file, token + "\n")
-            if a.ground_file:
-                _append_private(a.ground_file, f"{a.vehicle} {token}\n")
-            print(f"edge-keygen: wrote the token for {a.vehicle} to {a.file} (mode 0600)"
-                  + (f" and added it to {a.ground_file}" if a.ground_file else
-                     "; add 'VEHICLE TOKEN' to edge-ground's --token-file (or use --ground-file)"))
-    except FileExistsError:
-        print(f"edge-keygen: error: {a.file} exists; not overwriting a secret", file=sys.stderr)
-        return 2
-    except OSError as e:
-        print(f"edge-keygen: error: {e}", file=sys.stderr)
-        return 2
-    return 0
+            key = secrets.token_bytes(32)
+        _write_new(a.file, key.hex() + "\n")
+        done = {"kind": "mavlink", "file": a.file, "mode": "0600"}
+        text = (f"edge-keygen: wrote a MAVLink signing key to {a.file} (mode 0600); set the same key on the "
+                "autopilot, and [mavlink] signing_key_file to this file")
+    else:
+        if not valid_name(a.vehicle):
+            p.error(f"--vehicle must be 1-64 of [A-Za-z0-9_.-], got {a.vehicle!r}")
+        token = secrets.token_urlsafe(32)
+        _write_new(a.file, token + "\n")
+        if a.ground_file:
+            _append_private(a.ground_file, f"{a.vehicle} {token}\n")
+        done = {"kind": "token", "file": a.file, "mode": "0600", "vehicle": a.vehicle, "ground_file": a.ground_file}
+        text = (f"edge-keygen: wrote the token for {a.vehicle} to {a.file} (mode 0600)"
+                + (f" and added it to {a.ground_file}" if a.ground_file else
+                   "; add 'VEHICLE TOKEN' to edge-ground's --token-file (or use --ground-file)"))
+    if a.json:
+        print(json.dumps(done))
+    elif a.verbosity >= 0:
+        print(text)
+    return cli.EXIT_OK
 
 
 if __name__ == "__main__":
