@@ -77,8 +77,11 @@ def main() -> int:
         train_rates.append(args.batch * rate(step, args.seconds / 2))
     g = sum(gen_rates) / len(gen_rates)
     t = sum(train_rates) / len(train_rates)
+    from edge.host_cpu import host_cpu, host_line
+
+    print(f"bench/datagen.py: host {host_line()}", file=sys.stderr)
     print(json.dumps({
-        "size": f"{w}x{h}", "generator_images_per_s_one_core": round(g, 1),
+        "host": host_cpu(), "size": f"{w}x{h}", "generator_images_per_s_one_core": round(g, 1),
         "training_samples_per_s_one_core": round(t, 1), "generator_over_training": round(g / t, 2),
         "target_images_per_s": 30, "setup_s": round(setup, 1), "fonts": len(gen.fonts),
         "vocabulary": len(gen.vocabulary), "word_crops": len(gen.word_crops), "backgrounds": len(gen.backgrounds),

@@ -122,6 +122,9 @@ def main(argv=None) -> int:
         mininet = get_model("mininet", classes).eval()
     print(f"bench/export.py: MiniNet {'from ' + str(args.checkpoint) if trained else '(untrained)'}, "
           f"{classes} classes, {SIZE[0]}x{SIZE[1]}, batch 1, 2 threads, onnxruntime {ort.__version__}", flush=True)
+    from edge.host_cpu import host_line
+
+    print(f"bench/export.py: host {host_line()}", flush=True)
     calib, calib_src = calibration_inputs(args.calib_count)
     preset = get_preset("avx2")
     results: dict = {"config": {"size": list(SIZE), "batch": 1, "threads": 2, "classes": classes,

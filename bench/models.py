@@ -56,6 +56,9 @@ def main(argv: list[str] | None = None) -> dict:
     x = torch.rand(1, 3, HEIGHT, WIDTH) - 0.5
     xn = x.numpy()
     entries = []
+    from edge.host_cpu import host_line
+
+    print(f"bench/models.py: host {host_line()}")
     print(f"building {len(CONFIGS)} models and exporting them to ONNX ...", file=sys.stderr)
     for arch, classes in CONFIGS:
         model = get_model(arch, classes).eval()

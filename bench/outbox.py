@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import os
 import platform
+import json
 import sys
 import tempfile
 import time
@@ -129,12 +130,17 @@ def main() -> None:
     ap.add_argument("--items", type=int, default=200)
     ap.add_argument("--width", type=int, default=1280)
     ap.add_argument("--dir", help="where to put the outbox (default: a temp dir; pick the drone's disk to measure it)")
+    ap.add_argument("--json", type=Path, help="also write the figures to this JSON file")
     a = ap.parse_args()
     imgs, source = frames(a.width)
-    print(f"outbox benchmark: {source}; {platform.machine()}, {os.cpu_count()} CPUs, python {platform.python_version()}")
+    from edge.host_cpu import host_cpu, host_line
+
+    print(f"outbox benchmark: {source}; host {host_line()}, python {platform.python_version()}")
+    figures: dict = {"host": host_cpu(), "source": source, "items": a.items, "uplink": {}}
     with tempfile.TemporaryDirectory(dir=a.dir) as d:
         root = Path(d)
         e = bench_enqueue(root, imgs, a.items)
+        figures["enqueue"] = e
         print(f"enqueue ({e['jpeg_kb']:.0f} kB JPEGs, SQLite WAL synchronous=FULL + fsync):")
         print(f"  JPEG bytes : {e['bytes_items_s']:8.1f} items/s  ({1000 / e['bytes_items_s']:.2f} ms/item)")
         print(f"  BGR array  : {e['array_items_s']:8.1f} items/s  ({1000 / e['array_items_s']:.2f} ms/item,"
@@ -144,6 +150,7 @@ def main() -> None:
         print("uplink CPU per MB sent (unlimited budget; receiver in another process):")
         for kind in ("spool", "http", "mqtt"):
             r = bench_uplink(root, imgs, a.items, kind)
+            figures["uplink"][kind] = r
             if isinstance(r, str):
                 print(f"  {kind:5}: {r}")
             else:
@@ -152,9 +159,12 @@ def main() -> None:
         # Paced at a radio-like budget the loop mostly waits: what does that cost per MB and per second?
         paced = 2_000_000.0
         r = bench_uplink(root, imgs, max(8, int(paced * 4 / (e["jpeg_kb"] * 1000))), "http", rate=paced)
+        figures["uplink"]["http_paced_2MB_s"] = r
         if not isinstance(r, str):
             print(f"  http paced at {paced / 1e6:g} MB/s: {r['cpu_s_per_mb'] * 1000:.1f} ms CPU/MB,"
                   f" {100 * r['cpu_frac']:.1f} % of one CPU ({r['mb_s']:.2f} MB/s achieved)")
+    if a.json:
+        a.json.write_text(json.dumps(figures, indent=1, default=str))
 
 
 if __name__ == "__main__":
