@@ -164,7 +164,7 @@ def run_command(prog: str, body: Callable[[], int | None], *,
             print(str(e), file=sys.stderr)
             return EXIT_RUNTIME
         except CheckFailed as e:
-            print(f"{prog}: {_one_line(e)}", file=sys.stderr)
+            print(f"{prog}: error: {_one_line(e)}", file=sys.stderr)
             return EXIT_CHECK_FAILED
         except (UsageError, *usage) as e:
             print(f"{prog}: error: {_one_line(e)}", file=sys.stderr)

@@ -133,8 +133,9 @@ def _verdict_text(v: dict | None) -> str:
     return text
 
 
-HEADLINE_COLUMNS = ("model", "prec", "target", "run", "thr", "emul", "p50", "p90", "p99", "max", "mean±std", "N",
-                    "fps", "init ms", "1st ms", "load MiB", "peak+ MiB", "budget (p90)", "verdict")
+HEADLINE_COLUMNS = ("model", "prec", "target", "run", "threads", "emulated", "p50 ms", "p90 ms", "p99 ms", "max ms",
+                    "mean±std ms", "N runs", "fps", "init ms", "1st ms", "load MiB", "peak+ MiB", "budget (p90)",
+                    "verdict")
 
 
 def headline_rows(report: dict) -> list[list[str]]:

@@ -114,7 +114,7 @@ class Ground(Subprocess):
         return f"http://127.0.0.1:{self.http_port}/v1/keyframes"
 
     def start(self) -> "Ground":
-        cmd = [sys.executable, "-m", "ground", "--root", str(self.root)]
+        cmd = [sys.executable, "-m", "ground", "-o", str(self.root)]
         if self.http_port is not None:
             cmd += ["--http", f"127.0.0.1:{self.http_port}"]
         if self.mqtt_port is not None:

@@ -40,7 +40,7 @@ def chain(tmp_path_factory):
     args = re.search(r"to serve it again: edge-ground (.+)", r.stdout)[1].split()
     rows = json.loads((work / "demo" / "keyframes.json").read_text())
     assert len(rows) >= 2 and "0 left in the outbox" in r.stdout
-    assert args[0] == "--root" and args[2] == "--http"
+    assert args[0] == "-o" and args[2] == "--http"
     port = int(args[3].rpartition(":")[2])
     ground = Ground(Path(args[1]), port, extra_args=tuple(args[4:])).start()
     secrets = work / "demo" / "secrets"

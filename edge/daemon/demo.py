@@ -59,7 +59,7 @@ class DemoGround:
         self.port = _free_tcp_port()
         self.base = f"http://127.0.0.1:{self.port}"
         self.url = f"{self.base}/v1/keyframes"
-        self.args = ["--root", str(out / "ground"), "--http", f"127.0.0.1:{self.port}", "--token-file", str(tokens),
+        self.args = ["-o", str(out / "ground"), "--http", f"127.0.0.1:{self.port}", "--token-file", str(tokens),
                      "--viewer-token-file", str(viewers)]
         self.log = out / "ground.log"
         self.proc: subprocess.Popen | None = None

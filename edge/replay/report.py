@@ -12,10 +12,16 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-__all__ = ["draw_timeline", "contact_sheet", "write_html"]
+__all__ = ["draw_timeline", "contact_sheet", "write_html", "CPU_TARGET_MS_PER_FRAME"]
+
+# The selection's CPU budget per frame beside V-SLAM on the drone (docs/keyframes.md, "Cost").
+CPU_TARGET_MS_PER_FRAME = 3.0
+# summary["stage_cpu_ms_per_frame"] keys that are sums of the others, not stages of their own
+_STAGE_SUMS = ("total", "base_trigger", "selection")
 
 _FONT = cv2.FONT_HERSHEY_SIMPLEX
 _COLOURS = {  # BGR
+    "text": (0, 0, 230),
     "blur": (200, 120, 0),
     "brightness": (0, 160, 0),
     "sc_quality": (160, 0, 160),
@@ -25,55 +31,83 @@ _COLOURS = {  # BGR
 }
 
 
+def _nice_step(span: float, n: int = 8) -> float:
+    raw = max(span, 1e-9) / n
+    mag = 10 ** int(np.floor(np.log10(raw)))
+    return next(m * mag for m in (1, 2, 5, 10) if m * mag >= raw)
+
+
 def draw_timeline(frames: list[dict], keyframes: list[dict], path: Path, width: int = 1600) -> None:
-    """Per-frame raw sc_BL / sc_BR (each over its max in the recording), window sc_quality and
-    sc_semantic dots, base keyframes as grey ticks (bottom) and selected keyframes as orange (top)."""
-    height, left, right, top, bottom = 420, 60, 20, 40, 70
+    """Per frame against time (s): sc_BL and sc_BR, each over its own maximum (left scale, 0-1),
+    the window's sc_quality (left scale) and the text share of each scored frame in % of the frame
+    (right scale, the unit the daemon prints); base keyframes as grey ticks (bottom) and selected
+    keyframes as orange (top)."""
+    height, left, right, top, bottom = 440, 70, 70, 40, 90
     img = np.full((height, width, 3), 255, np.uint8)
-    n = max((f["index"] for f in frames if "blur" in f), default=0) + 1
+    per = sorted((f for f in frames if "blur" in f), key=lambda f: f["index"])  # window records come later
+    t_of = {f["index"]: f["t"] for f in frames if "t" in f}
+    t_end = max(t_of.values(), default=0.0) or 1.0
+    dt = t_end / max(1, max(t_of, default=1))
     plot_w, plot_h = width - left - right, height - top - bottom
 
+    def x_of_t(t):
+        return int(left + plot_w * t / t_end)
+
     def x_of(i):
-        return int(left + plot_w * i / max(1, n - 1))
+        return x_of_t(t_of.get(i, i * dt))
 
     def y_of(v):
         return int(top + plot_h * (1 - max(0.0, min(1.0, v))))
 
+    def text(s, at, colour=(0, 0, 0), scale=0.45):
+        cv2.putText(img, s, at, _FONT, scale, colour, 1, cv2.LINE_AA)
+
     cv2.rectangle(img, (left, top), (left + plot_w, top + plot_h), (0, 0, 0), 1)
-    for v in (0.25, 0.5, 0.75):
-        cv2.line(img, (left, y_of(v)), (left + plot_w, y_of(v)), (230, 230, 230), 1)
-    per = [f for f in frames if "blur" in f]
+    texts = [100 * f["text_fraction"] for f in frames if f.get("text_fraction") is not None]
+    t_max = max(texts, default=0.0)
+    pct_top = _nice_step(t_max, 4) * 4 if t_max > 0 else 1.0
+    for v in (0.0, 0.25, 0.5, 0.75, 1.0):  # left scale: fraction of max; right scale: text %
+        y = y_of(v)
+        if 0 < v < 1:
+            cv2.line(img, (left, y), (left + plot_w, y), (230, 230, 230), 1)
+        text(f"{v:.2f}", (left - 42, y + 5))
+        text(f"{v * pct_top:g} %", (left + plot_w + 6, y + 5), _COLOURS["text"])
+    step = _nice_step(t_end)
+    t = 0.0
+    while t <= t_end + 1e-9:  # time axis in seconds
+        x = x_of_t(t)
+        cv2.line(img, (x, top + plot_h), (x, top + plot_h + 5), (0, 0, 0), 1)
+        text(f"{t:g}", (x - 8, top + plot_h + 32))
+        t += step
+    text("time (s)", (left + plot_w // 2 - 30, top + plot_h + 50))
+    text("score / its max", (4, top - 12))
+    text("text % of frame", (left + plot_w - 60, top - 12), _COLOURS["text"])
     for key in ("blur", "brightness"):
         vals = np.array([f[key] for f in per], float)
         if vals.size and vals.max() > 0:
             vals = vals / vals.max()
             pts = np.array([[x_of(f["index"]), y_of(v)] for f, v in zip(per, vals)], np.int32)
             cv2.polylines(img, [pts], False, _COLOURS[key], 1, cv2.LINE_AA)
-    scored = [f for f in frames if "sc_quality" in f]
-    for f in scored:
+    for f in (f for f in frames if "sc_quality" in f):
         cv2.circle(img, (x_of(f["index"]), y_of(f["sc_quality"])), 2, _COLOURS["sc_quality"], -1)
-    sem = [f for f in frames if f.get("sc_semantic") is not None]
-    smax = max((f["sc_semantic"] for f in sem), default=0.0)
-    for f in sem:
-        v = f["sc_semantic"] / smax if smax > 0 else 0.0
-        cv2.drawMarker(img, (x_of(f["index"]), y_of(v)), _COLOURS["sc_semantic"], cv2.MARKER_TRIANGLE_UP, 7, 1)
+    for f in frames:
+        if f.get("text_fraction") is not None:
+            cv2.drawMarker(img, (x_of(f["index"]), y_of(100 * f["text_fraction"] / pct_top)), _COLOURS["text"],
+                           cv2.MARKER_TRIANGLE_UP, 7, 1)
     for k in keyframes:
         xb = x_of(k["base_frame"])
         cv2.line(img, (xb, top + plot_h), (xb, top + plot_h + 14), _COLOURS["base"], 2)
         xs = x_of(k["frame"])
-        cv2.line(img, (xs, top - 14), (xs, top), _COLOURS["selected"], 2)
+        cv2.line(img, (xs, top - 8), (xs, top), _COLOURS["selected"], 2)
         cv2.line(img, (xs, top), (xs, top + plot_h), (200, 225, 255), 1)
-    cv2.putText(img, "0", (left - 4, top + plot_h + 32), _FONT, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
-    cv2.putText(img, f"frame {n - 1}", (left + plot_w - 80, top + plot_h + 32), _FONT, 0.45, (0, 0, 0), 1,
-                cv2.LINE_AA)
-    legend = [("sc_BL / max", "blur"), ("sc_BR / max", "brightness"), ("sc_quality (window)", "sc_quality"),
-              (f"sc_semantic / {smax:.0f}", "sc_semantic"), ("base keyframe (bottom)", "base"),
-              ("selected keyframe (top)", "selected")]
+    legend = [("sharpness sc_BL / max", "blur"), ("brightness sc_BR / max", "brightness"),
+              ("sc_quality (window)", "sc_quality"), ("text % (right scale)", "text"),
+              ("base keyframe (bottom)", "base"), ("selected keyframe (top)", "selected")]
     x = left
-    for text, key in legend:
+    for label, key in legend:
         cv2.rectangle(img, (x, height - 22), (x + 14, height - 10), _COLOURS[key], -1)
-        cv2.putText(img, text, (x + 20, height - 11), _FONT, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
-        x += 30 + 9 * len(text)
+        text(label, (x + 20, height - 11))
+        x += 30 + 9 * len(label)
     _write_image(path, img)
 
 
@@ -119,7 +153,12 @@ def contact_sheet(pairs: list[tuple[dict, np.ndarray | None, np.ndarray]], path:
     cells = []
     for n, (rec, base_img, sel_img) in enumerate(pairs):
         sel = _thumb(sel_img, thumb_w)
-        base = _thumb(base_img, thumb_w) if base_img is not None else np.full_like(sel, 235)
+        if base_img is not None:
+            base = _thumb(base_img, thumb_w)
+        else:  # say why the cell is empty rather than leave a grey box
+            base = np.full_like(sel, 235)
+            for r, line in enumerate(("base frame not among", "the window's candidates,", "so not kept in memory")):
+                cv2.putText(base, line, (8, 24 + 18 * r), _FONT, 0.45, (90, 90, 90), 1, cv2.LINE_AA)
         texts = None
         if words is not None and n < len(words):
             texts = (_word_lines(words[n]["base"], thumb_w), _word_lines(words[n]["selected"], thumb_w))
@@ -168,6 +207,37 @@ def _words_cell(side: dict | None) -> str:
     return f"<td>{head}{' '.join(parts)}</td>"
 
 
+def _summary_card(s: dict) -> str:
+    """Frames, keyframes, how many changed from the base, CPU per frame against the target, and
+    a bar of the CPU per stage."""
+    esc = html.escape
+    cpu = s.get("cpu_ms_per_frame", 0.0)
+    ok = cpu <= CPU_TARGET_MS_PER_FRAME
+    stages = {k: v for k, v in (s.get("stage_cpu_ms_per_frame") or {}).items() if k not in _STAGE_SUMS and v > 0}
+    total = sum(stages.values()) or 1.0
+    palette = ("#4c6ef5", "#e8590c", "#2f9e44", "#ae3ec9", "#f08c00", "#1098ad", "#c2255c", "#5c940d", "#868e96")
+    bar = "".join(f'<span class="seg" title="{esc(k)}: {v:.2f} ms" data-stage="{esc(k)}" '
+                  f'style="width:{100 * v / total:.2f}%;background:{palette[i % len(palette)]}"></span>'
+                  for i, (k, v) in enumerate(stages.items()))
+    legend = " · ".join(f'<span style="color:{palette[i % len(palette)]}">■</span> {esc(k)} {v:.2f} ms'
+                        for i, (k, v) in enumerate(stages.items()))
+    duration = s["frames"] / s["fps"] if s.get("fps") else 0.0
+    model = s.get("model") or {}
+    return f"""<div class="card" id="summary">
+<div class="kv"><b>{s['frames']}</b> frames ({duration:.1f} s at {s['fps']:g} fps)</div>
+<div class="kv"><b>{s['base_keyframes']}</b> base keyframes ({esc(s['visual_rule'])} rule, {esc(s['trigger'])} trigger),
+<b>{s['selected_keyframes']}</b> selected in mode <b>{esc(s['mode'])}</b>,
+<b>{s['selected_differs_from_base']}</b> changed vs base</div>
+<div class="kv">CPU per frame: <b class="{'ok' if ok else 'over'}">{cpu:.2f} ms</b> against the
+{CPU_TARGET_MS_PER_FRAME:g} ms target ({'within' if ok else 'over'}; decode included, wall
+{s.get('wall_ms_per_frame', 0):.2f} ms per frame)</div>
+<div class="kv">model: {esc(str(model.get('path', 'none')))} {esc(str(model.get('precision', '')))}
+{'x'.join(map(str, model.get('input_size', []))) if model else ''}; {s.get('model_frames', 0)} frames through it;
+poses on {s.get('frames_with_pose', 0)} keyframes</div>
+<div class="stagebar">{bar}</div><div class="legend">CPU per frame by stage (ms): {legend}</div>
+</div>"""
+
+
 def write_html(path: Path, summary: dict, keyframes: list[dict], evaluation: dict | None,
                words: list[dict] | None = None) -> None:
     esc = html.escape
@@ -177,7 +247,7 @@ def write_html(path: Path, summary: dict, keyframes: list[dict], evaluation: dic
             f"<td>{esc(str(v))}</td>" for v in (
                 k["frame"], f"{k['t']:.2f}", k["base_frame"], k["base_reason"], k["window"],
                 "" if k["sc_quality"] is None else f"{k['sc_quality']:.3f}",
-                "" if k["sc_semantic"] is None else f"{k['sc_semantic']:.1f}",
+                "" if k.get("text_fraction") is None else f"{100 * k['text_fraction']:.2f} %",
                 "" if not k.get("pose") else ", ".join(f"{x:.2f}" for x in k["pose"].get("ned", [])),
             )
         ) + (_words_cell(by_kf.get(k["frame"], {}).get("base")) + _words_cell(by_kf.get(k["frame"], {}).get("selected"))
@@ -193,15 +263,19 @@ def write_html(path: Path, summary: dict, keyframes: list[dict], evaluation: dic
              f"<details><summary>raw</summary><pre>{esc(json.dumps(evaluation, indent=1))}</pre></details>"
     page = f"""<!doctype html><html><head><meta charset="utf-8"><title>edge-replay: {esc(summary['source'])}</title>
 <style>body{{font-family:sans-serif;margin:1.5em}} td,th{{border:1px solid #ccc;padding:2px 6px;font-size:13px}}
-table{{border-collapse:collapse}}</style></head><body>
+table{{border-collapse:collapse}} .card{{border:1px solid #dee2e6;border-radius:6px;padding:10px 14px;max-width:900px}}
+.kv{{margin:3px 0}} .ok{{color:#2b8a3e}} .over{{color:#c92a2a}}
+.stagebar{{display:flex;height:18px;border:1px solid #ced4da;margin-top:8px}} .seg{{display:block;height:100%}}
+.legend{{font-size:12px;color:#495057}}</style></head><body>
 <h1>Keyframes of {esc(Path(summary['source']).name)}</h1>
-<pre>{esc(json.dumps(summary, indent=1))}</pre>
+{_summary_card(summary)}
+<details><summary>summary.json</summary><pre>{esc(json.dumps(summary, indent=1))}</pre></details>
 <h2>Score timeline</h2><img src="report/timeline.png" style="max-width:100%">
 <h2>Base (left) vs selected (right){" and the words each read" if words is not None else ""}</h2>
 <img src="report/contact_sheet.jpg" style="max-width:100%">
 {ev}
 <h2>Keyframes</h2><table><tr><th>frame</th><th>t (s)</th><th>base</th><th>trigger</th><th>window</th>
-<th>sc_quality</th><th>sc_semantic</th><th>pose NED (m)</th>{word_heads}<th>image</th></tr>
+<th>sc_quality (0-1)</th><th>text % of frame</th><th>pose NED (m)</th>{word_heads}<th>image</th></tr>
 {rows}</table></body></html>
 """
     path.write_text(page)
