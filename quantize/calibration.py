@@ -74,23 +74,43 @@ def _from_video(path: Path, count: int) -> list[np.ndarray]:
     return images
 
 
-def check_calibration_source(source: str | Path, count: int) -> str:
-    """What :func:`load_calibration_images` would refuse, found in milliseconds (before a slow
-    export): a count below 1, a missing source, a folder without a decodable image, a video that
-    does not open or decode. Returns a short description of the source."""
+def _source_kind(source: str | Path, count: int) -> tuple[Path, str]:
+    """(path, "folder" | "video" | "image"), or the one-line reason it cannot be a source."""
     if count < 1:
         raise CalibrationError(f"--calib-count must be >= 1, got {count}")
     src = Path(source)
     if not src.exists():
         raise CalibrationError(f"calibration source not found: {src}")
     if src.is_dir():
+        return src, "folder"
+    if src.suffix.lower() in VIDEO_SUFFIXES:
+        return src, "video"
+    if src.suffix.lower() in IMAGE_SUFFIXES:
+        return src, "image"
+    raise CalibrationError(f"calibration source {src} is neither a folder, an image nor a video "
+                           f"({', '.join(sorted(VIDEO_SUFFIXES))})")
+
+
+def _read_image(src: Path) -> np.ndarray:
+    img = cv2.imread(str(src), cv2.IMREAD_COLOR)
+    if img is None:
+        raise CalibrationError(f"cannot decode calibration image {src}")
+    return img
+
+
+def check_calibration_source(source: str | Path, count: int) -> str:
+    """What :func:`load_calibration_images` would refuse, found in milliseconds (before a slow
+    export): a count below 1, a missing source, a folder without a decodable image, a video that
+    does not open or decode. Returns a short description of the source."""
+    src, kind = _source_kind(source, count)
+    if kind == "folder":
         files = sorted(p for p in src.rglob("*") if p.suffix.lower() in IMAGE_SUFFIXES and p.is_file())
         if not files:
             raise CalibrationError(f"no images ({', '.join(sorted(IMAGE_SUFFIXES))}) in calibration folder {src}")
         if not any(cv2.imread(str(p), cv2.IMREAD_COLOR) is not None for p in files[:20]):
             raise CalibrationError(f"cannot decode the images in calibration folder {src} (the first 20 tried)")
         return f"folder of {len(files)} images"
-    if src.suffix.lower() in VIDEO_SUFFIXES:
+    if kind == "video":
         cap = cv2.VideoCapture(str(src))
         try:
             if not cap.isOpened():
@@ -101,12 +121,8 @@ def check_calibration_source(source: str | Path, count: int) -> str:
             return f"video of {int(cap.get(cv2.CAP_PROP_FRAME_COUNT) or 0)} frames"
         finally:
             cap.release()
-    if src.suffix.lower() in IMAGE_SUFFIXES:
-        if cv2.imread(str(src), cv2.IMREAD_COLOR) is None:
-            raise CalibrationError(f"cannot decode calibration image {src}")
-        return "one image"
-    raise CalibrationError(f"calibration source {src} is neither a folder, an image nor a video "
-                           f"({', '.join(sorted(VIDEO_SUFFIXES))})")
+    _read_image(src)
+    return "one image"
 
 
 def load_calibration_images(source: str | Path, count: int, input_size: tuple[int, int],
@@ -116,23 +132,13 @@ def load_calibration_images(source: str | Path, count: int, input_size: tuple[in
 
     ``exclude``: file names never to use (the held-out validation images, when the calibration
     folder is also the validation folder)."""
-    if count < 1:
-        raise CalibrationError(f"--calib-count must be >= 1, got {count}")
-    src = Path(source)
-    if not src.exists():
-        raise CalibrationError(f"calibration source not found: {src}")
-    if src.is_dir():
+    src, kind = _source_kind(source, count)
+    if kind == "folder":
         images = _from_folder(src, count, exclude or set())
-    elif src.suffix.lower() in VIDEO_SUFFIXES:
+    elif kind == "video":
         images = _from_video(src, count)
-    elif src.suffix.lower() in IMAGE_SUFFIXES:
-        img = cv2.imread(str(src), cv2.IMREAD_COLOR)
-        if img is None:
-            raise CalibrationError(f"cannot decode calibration image {src}")
-        images = [img]
     else:
-        raise CalibrationError(f"calibration source {src} is neither a folder, an image nor a video "
-                               f"({', '.join(sorted(VIDEO_SUFFIXES))})")
+        images = [_read_image(src)]
     return [preprocess(img, tuple(input_size), contract) for img in images]
 
 

@@ -396,6 +396,21 @@ class NotifySocket:
         self.sock.close()
 
 
+# -- the drone install: torch made unimportable ---------------------------------------------------
+
+# Python source that makes ``import torch`` (and torchvision) fail, as on the drone install; run it
+# first in a fresh interpreter (``python -c BLOCK_TORCH + rest``).
+BLOCK_TORCH = r"""
+import sys
+class Block:
+    def find_spec(self, name, path=None, target=None):
+        if name.split(".")[0] in {"torch", "torchvision"}:
+            raise ImportError(f"blocked: {name}")
+        return None
+sys.meta_path.insert(0, Block())
+"""
+
+
 # -- models and data ---------------------------------------------------------------------------
 
 def model_metadata(width: int, height: int, classes=("background", "text"), precision="fp32") -> dict[str, str]:

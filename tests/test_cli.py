@@ -18,7 +18,7 @@ try:
 except ModuleNotFoundError:  # Python 3.10
     import tomli as tomllib
 
-from helpers import make_icdar_folder, make_red_text_model
+from helpers import BLOCK_TORCH, make_icdar_folder, make_red_text_model
 
 REPO = Path(__file__).resolve().parents[1]
 SCRIPTS = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]["scripts"]
@@ -178,14 +178,8 @@ def test_closed_pipe_is_not_a_traceback(tmp_path):
     assert "rc=141" in r.stderr or "rc=3" in r.stderr or "rc=0" in r.stderr, r.stderr
 
 
-_BLOCK_TORCH = r"""
-import runpy, sys
-class Block:
-    def find_spec(self, name, path=None, target=None):
-        if name.split(".")[0] in {"torch", "torchvision"}:
-            raise ImportError(f"blocked: {name}")
-        return None
-sys.meta_path.insert(0, Block())
+_BLOCK_TORCH = BLOCK_TORCH + r"""
+import runpy
 sys.argv = sys.argv[1:]
 runpy.run_module(sys.argv[0], run_name="__main__", alter_sys=True)
 """

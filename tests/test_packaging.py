@@ -11,18 +11,14 @@ from pathlib import Path
 
 import pytest
 
+from helpers import BLOCK_TORCH
+
 REPO = Path(__file__).resolve().parents[1]
 FORBIDDEN = {"torch", "mininet", "export", "quantize", "torchvision", "onnx"}
 
 # Imports every edge module with torch made unimportable, then checks that nothing forbidden loaded.
-_BLOCK_AND_IMPORT = r"""
-import importlib, pkgutil, sys
-class Block:
-    def find_spec(self, name, path=None, target=None):
-        if name.split(".")[0] in {"torch", "torchvision"}:
-            raise ImportError(f"blocked: {name}")
-        return None
-sys.meta_path.insert(0, Block())
+_BLOCK_AND_IMPORT = BLOCK_TORCH + r"""
+import importlib, pkgutil
 import edge
 failed = []
 for mod in pkgutil.walk_packages(edge.__path__, "edge."):
