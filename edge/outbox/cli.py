@@ -101,15 +101,21 @@ def cmd_drain(box: Outbox, a: argparse.Namespace, conf: dict[str, Any]) -> int:
     transport = make_transport(kind, settings)
     uplink = Uplink(box, transport, UplinkConfig.from_dict(up_section))
     before = box.stats().items
-    print(f"edge-queue: draining {before} item(s) via {transport.describe()}"
-          f" at {uplink.config.rate_bytes_s:g} B/s (timeout {a.timeout:g} s)", flush=True)
+    if a.verbosity >= 0:
+        print(f"edge-queue: draining {before} item(s) via {transport.describe()}"
+              f" at {uplink.config.rate_bytes_s:g} B/s (timeout {a.timeout:g} s)", file=sys.stderr, flush=True)
     try:
         done = uplink.drain(a.timeout)
     finally:
         s = uplink.stats
         uplink.stop()
-    print(f"edge-queue: sent {s.sent_items} ({s.sent_bytes} bytes), acked {s.acked},"
-          f" {box.stats().items} left" + (f"; last error: {s.last_error}" if s.last_error and not done else ""))
+    left = box.stats().items
+    if a.json:
+        print(json.dumps({"sent": s.sent_items, "sent_bytes": s.sent_bytes, "acked": s.acked, "left": left,
+                          "done": done, "last_error": s.last_error}))
+    else:
+        print(f"edge-queue: sent {s.sent_items} ({s.sent_bytes} bytes), acked {s.acked},"
+              f" {left} left" + (f"; last error: {s.last_error}" if s.last_error and not done else ""))
     return 0 if done else 1
 
 
@@ -122,7 +128,7 @@ def cmd_purge(box: Outbox, a: argparse.Namespace, conf: dict[str, Any]) -> int:
         n = box.purge(ids=a.id)
     else:
         n = box.purge(below_priority=a.below)
-    print(f"edge-queue: purged {n} item(s)")
+    print(json.dumps({"purged": n}) if a.json else f"edge-queue: purged {n} item(s)")
     return 0
 
 
@@ -146,13 +152,16 @@ def build_parser() -> cli.Parser:
     s.add_argument("--rate", type=float, help="budget in bytes/s (default: uplink.rate_bytes_s)")
     s.add_argument("--burst", type=int, help="burst in bytes (default: uplink.burst_bytes)")
     s.add_argument("--timeout", type=float, default=60.0, help="give up after this many seconds (exit 1)")
+    cli.add_json(s, "what was sent")
     s = sub.add_parser("purge", help="delete items unsent", description="Delete items without sending them.")
     s.add_argument("--all", action="store_true", help="every item")
     s.add_argument("--id", nargs="+", help="these item ids")
     s.add_argument("--below", type=float, metavar="PRIORITY", help="items whose priority is below PRIORITY")
-    sub.add_parser("recover", help="rebuild a corrupt index from the item files (the old index is kept aside;"
-                                   " refused while the daemon runs)",
-                   description="Rebuild a corrupt index from the item files; the old index is kept aside.")
+    cli.add_json(s, "how many were deleted")
+    s = sub.add_parser("recover", help="rebuild a corrupt index from the item files (the old index is kept aside;"
+                                       " refused while the daemon runs)",
+                       description="Rebuild a corrupt index from the item files; the old index is kept aside.")
+    cli.add_json(s, "what was rebuilt")
     return p
 
 
@@ -176,8 +185,12 @@ def _run(a: argparse.Namespace) -> int:
             with box:
                 s = box.stats()
                 where = f"old index kept as {kept}" if kept else "there was no old index"
-                print(f"edge-queue: {where}; rebuilt index holds {s.items} item(s)"
-                      f" ({s.bytes} bytes); recovery: {box.recovered}")
+                if a.json:
+                    print(json.dumps({"old_index": str(kept) if kept else None, "items": s.items, "bytes": s.bytes,
+                                      "recovery": str(box.recovered)}))
+                else:
+                    print(f"edge-queue: {where}; rebuilt index holds {s.items} item(s)"
+                          f" ({s.bytes} bytes); recovery: {box.recovered}")
             return 0
         if a.cmd in ("ls", "stats"):  # read-only: nothing is created, locked or changed
             with Outbox(cfg, readonly=True) as box:
