@@ -15,12 +15,14 @@ runs) and ``timer`` (a keyframe at least every second: the model's load of a bus
 
     python bench/keyframes.py [--model M.onnx] [--compare OTHER.onnx] [--video V] [--threads 2] [--repeat 2]
 
-Without --model it uses build/selection/model.int8.onnx, else models/*/model.int8.onnx, else says how
-to make one. The selection model the docs recommend (docs/keyframes.md, "Cost") is the shipped
-checkpoint exported as INT8 at 256×128 with a dynamic batch:
+Without --model it uses models/mininet-text/selection.int8.onnx, else build/selection/model.int8.onnx,
+else models/*/model.int8.onnx, else says how to make one. The selection model the docs recommend
+(docs/keyframes.md, "Cost") is the shipped checkpoint exported as INT8 at 256×128 with a dynamic
+batch, behind the accuracy gate (``--val``: the fast SELU lookup only where it keeps the IoU):
 
     edge-export models/mininet-text/mininet-text.pt -o build/selection --input-size 256x128 \
-        --batch dynamic --int8 --calib edge/samples/text_sign.mp4
+        --batch dynamic --int8 --calib edge/samples/text_sign.mp4 \
+        --val ../shared/data/icdar2015_train --val-ids 901-1000
 """
 
 from __future__ import annotations
@@ -48,8 +50,8 @@ TARGET_BASE_TRIGGER_MS = 2.0
 
 
 def find_model() -> str | None:
-    for pattern in ("build/selection/model.int8.onnx", "models/*/model.int8.onnx", "models/*/*/model.int8.onnx", "models/*/model.onnx",
-                    "models/*/*/model.onnx"):
+    for pattern in ("models/mininet-text/selection.int8.onnx", "build/selection/model.int8.onnx", "models/*/model.int8.onnx",
+                    "models/*/*/model.int8.onnx", "models/*/model.onnx", "models/*/*/model.onnx"):
         hits = sorted(glob.glob(str(REPO / pattern)))
         if hits:
             return hits[0]
