@@ -211,15 +211,16 @@ def test_corrupt_index_is_a_clear_error_and_recover_rebuilds_it(tmp_path, capsys
         if os.path.exists(f"{db}{suffix}"):
             os.unlink(f"{db}{suffix}")
     db.write_bytes(b"this is not sqlite" * 100)
-    with pytest.raises(OutboxCorrupt, match="edge-queue recover") as e:
+    with pytest.raises(OutboxCorrupt, match=r"edge-queue --out \S+ recover") as e:
         Outbox(c)
     assert "\n" not in str(e.value)
+    hint = str(e.value).split("rebuild the index with: edge-queue ")[1].split()  # the command it names
     # The CLI says the same in one line and exits non-zero...
     assert queue_main(["--root", c.root, "stats"]) == 3
     err = capsys.readouterr().err
     assert "unreadable" in err and err.count("\n") == 1
     # ...and its recovery path rebuilds the index from the item files, keeping the old one aside.
-    assert queue_main(["--root", c.root, "recover"]) == 0
+    assert queue_main(hint) == 0  # the command the message names works as printed
     out = capsys.readouterr().out
     assert "rebuilt index holds 5 item(s)" in out
     assert any(n.startswith("outbox.db.corrupt-") for n in os.listdir(tmp_path / "box"))
