@@ -437,7 +437,9 @@ status_file = "{tmp_path / 'status.json'}"
         r = subprocess.run([sys.executable, "-m", "edge.daemon", "-c", str(cfg)], stdout=subprocess.PIPE,
                            stderr=stderr, text=True, timeout=60, env=env)
     logged = journal.read_text()
-    assert r.returncode == (3 if case == "dead camera" else 2), logged  # runtime failure / bad input
+    # both are bad input found by the pre-flight (a configured device that does not exist, a model
+    # file that does not load): exit 2 (docs/cli.md); a camera that exists but fails later is 3
+    assert r.returncode == 2, logged
     errors = [line for line in logged.splitlines() if line.startswith("<3>")]
     assert len(errors) == 1 and "Traceback" not in logged, logged
     want = "/dev/video97 does not exist" if case == "dead camera" else "cannot load model"
