@@ -158,6 +158,11 @@ def _run(model: Path, out: Path, seconds: float | None, video: Path, tlog: Path,
 source = "{video}"
 [model]
 path = "{model}"
+[selection]
+# The sample is a near-static view of one sign: ORB-SLAM2's rule (the default) keyframes it 3
+# times in 31 s, the first two before the replayed flight's first pose arrives. The timer rule
+# adds a keyframe a second, so the demo shows selection at work on each and poses on most.
+visual_rule = "timer"
 [mavlink]
 connection = "udpin:127.0.0.1:{port}"
 [outbox]

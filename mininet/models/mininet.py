@@ -3,7 +3,8 @@
 Faithful to Shathe/MiniNet-v1 ``Mininet.py``: separable convolutions without batch norm, SELU,
 alpha dropout, 386 channels at 1/64 (the paper's "386" is what the code uses), dilation on the
 last 1x3 convolution of a module only and horizontally only, TF-'SAME' alignment and
-full-resolution logits. See ``shared/research/mininet-architecture.md`` section 1.
+full-resolution logits. Reference: ``Mininet.py`` of https://github.com/Shathe/MiniNet-v1 (HEAD
+``6a52277``), the code of the paper https://ieeexplore.ieee.org/abstract/document/8793923.
 
 :class:`MiniNetReLU` (``"mininet-relu"``) is the one variant: the same layers and weights, with
 ReLU for SELU and plain dropout for alpha dropout. ONNX Runtime fuses a ReLU into the Conv before
