@@ -89,6 +89,8 @@ def to_markdown(r: dict) -> str:
                     "and the floor fitted per node on the calibration images. Output-code RMS error vs the float SELU: mean "
                     f"{sa.get('mean_rms_code_error')}, worst {sa.get('max_rms_code_error')} codes. This is an "
                     "approximation of the trained network: the accuracy gate below is what accepts it.", ""]
+        elif q.get("selu") == "none":
+            out += ["No SELU in this model: nothing to approximate (`--selu` does not apply).", ""]
         elif q.get("selu") == "exact":
             out += [f"SELU exact (`--selu {r.get('selu_mode', 'exact')}`): each SELU runs as ORT's float Selu between "
                     "a DequantizeLinear and a QuantizeLinear"

@@ -99,7 +99,10 @@ def quantize_gated(source: Path, workdir: Path, calib: list, preset: QuantPreset
     fp32_acc: dict | None = None         # with per-image counts
     sensitivity: dict | None = None
     ranked: list[dict] = []
-    approx = selu == "approx" or (selu == "auto" and evaluate is not None)
+    # A model without SELU (e.g. mininet-relu) has nothing to approximate: no approximation
+    # attempt, no "exact SELU" retry, no SELU metadata.
+    has_selu = any(n.op_type == "Selu" for n in onnx.load(str(source)).graph.node)
+    approx = has_selu and (selu == "approx" or (selu == "auto" and evaluate is not None))
     pre, cache = workdir / "int8-source.pre.onnx", workdir / "calibration-ranges.json"
     while True:
         k = len(attempts)
@@ -110,7 +113,7 @@ def quantize_gated(source: Path, workdir: Path, calib: list, preset: QuantPreset
         if approx:
             from quantize.selu_approx import approximate_selu
             qinfo["selu_approximation"] = approximate_selu(out_k, out_k, calib)
-        qinfo["selu"] = "approx" if approx else "exact"
+        qinfo["selu"] = "approx" if approx else "exact" if has_selu else "none"
         q = onnx.load(str(out_k))
         extra_meta = {"quantization_preset": preset.name}
         if approx:

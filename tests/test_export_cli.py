@@ -357,3 +357,26 @@ def test_output_folder_that_is_a_file(work, tmp_path, capsys):
     assert main([str(work["ckpt"]), "-o", str(blocker), "--input-size", SIZE]) == 2
     _one_line_error(capsys, str(blocker))
     assert blocker.read_text() == "not a folder"  # nothing overwritten
+
+
+@pytest.mark.slow
+def test_a_model_without_selu_gets_no_selu_approximation_or_retry(work):
+    # mininet-relu has no SELU: the gated INT8 loop must not claim an approximation (metadata,
+    # report) nor spend an "exact SELU" retry that changes nothing.
+    from mininet.models import MiniNetReLU
+
+    torch.manual_seed(0)
+    ckpt = save_checkpoint(work["root"] / "relu.pt", {
+        "arch": "mininet-relu", "num_classes": 2, "class_names": ["background", "text"], "input_size": [128, 64],
+        "model": MiniNetReLU(2).state_dict(), "config": {}, "metrics": {}, "iteration": 1})
+    out = work["root"] / "out-relu"
+    rc = main([str(ckpt), "-o", str(out), "--int8", "--calib", str(work["calib"]), "--calib-count", "4",
+               "--val", str(work["val"]), "--val-ids", "1-2", "--input-size", SIZE, "--runs", "5",
+               "--max-iou-drop", "100"])
+    assert rc == 0
+    rep = json.loads((out / "export-report.json").read_text())
+    assert rep["int8"]["selu"] == "none" and "selu_approximation" not in rep["int8"]
+    assert [a["selu"] for a in rep["int8"]["auto_exclude"]["attempts"]] == ["none"]
+    q = onnx.load(str(out / "model.int8.onnx"))
+    assert "selu_approximation" not in {p.key for p in q.metadata_props}
+    assert "No SELU in this model" in (out / "export-report.md").read_text()
