@@ -8,7 +8,8 @@
 #
 #   scripts/demo-daemon.sh [--seconds N] [--no-serve]   (MODEL=path/to/model.onnx to choose the model)
 #
-# Model: $MODEL if set; else the shipped text model (models/mininet-text/*.pt), or failing that the
+# Model: $MODEL if set; else the shipped selection model (models/mininet-text/selection.int8.onnx);
+# else the shipped text model (models/mininet-text/*.pt), or failing that the
 # briefly trained models/dev/mininet-text-quick.pt, exported with edge-export as the selection
 # model the docs recommend (INT8 at 256x128, dynamic batch: docs/keyframes.md, "Cost"); else, with
 # a warning, an untrained MiniNet (the plumbing runs the same, but its text scores mean nothing).
@@ -20,6 +21,12 @@ out=demo-out/daemon
 rm -rf "$out"
 mkdir -p "$out"
 model="${MODEL:-}"
+# The shipped selection model: the text model exported as docs/keyframes.md says, INT8 behind the
+# accuracy gate on 100 validation images (models/mininet-text/selection-export-report.md).
+shipped=models/mininet-text/selection.int8.onnx
+if [[ -z "$model" && -f "$shipped" ]]; then
+    model="$shipped"
+fi
 if [[ -z "$model" ]]; then
     # The shipped model when there is one, else the briefly trained development model.
     ckpt=$(ls models/mininet-text/*.pt 2>/dev/null | head -n 1 || true)

@@ -2,8 +2,8 @@
 (docs/cli.md, "Runnable commands in the docs"), so a stale command fails CI.
 
 Each runs with bash in a scratch folder that links the repository's ``edge/``, ``models/`` and
-``configs/`` (what a user's checkout has), with the venv's commands on PATH and ``$ICDAR2015`` set
-to a small generated folder in the ICDAR 2015 layout. A command may exit 0 or 1: 1 is a check that
+``configs/`` (what a user's checkout has), with the venv's commands on PATH and ``$ICDAR2015`` (ids 201..) and ``$ICDAR2015_TRAIN`` (ids
+901..) set to small generated folders in the ICDAR 2015 layout. A command may exit 0 or 1: 1 is a check that
 failed on this host (a missed latency budget), not a stale command; 2 (bad usage or input) and 3
 fail the block. ``<!-- runnable slow -->`` blocks run in document order in one folder per file, so
 that a later block may use what an earlier one wrote (the selection model).
@@ -58,8 +58,15 @@ def _scratch(tmp: Path) -> dict[str, str]:
         img.rename(img.with_name(img.name.replace(str(n), str(200 + n))))
         gt = icdar / "gt" / f"gt_img_{n}.txt"
         gt.rename(gt.with_name(f"gt_img_{200 + n}.txt"))
+    train = make_icdar_folder(tmp / "data" / "icdar2015_train", n=3)
+    for img in sorted((train / "images").iterdir()):  # ids 901.. as the validation --val-ids use
+        n = int(re.search(r"\d+", img.name).group())
+        img.rename(img.with_name(img.name.replace(str(n), str(900 + n))))
+        gt = train / "gt" / f"gt_img_{n}.txt"
+        gt.rename(gt.with_name(f"gt_img_{900 + n}.txt"))
     bin_dir = str(Path(sys.executable).parent)
-    return {**os.environ, "PATH": bin_dir + os.pathsep + os.environ.get("PATH", ""), "ICDAR2015": str(icdar)}
+    return {**os.environ, "PATH": bin_dir + os.pathsep + os.environ.get("PATH", ""), "ICDAR2015": str(icdar),
+            "ICDAR2015_TRAIN": str(train)}
 
 
 def _run(code: str, where: str, cwd: Path, env: dict) -> None:
