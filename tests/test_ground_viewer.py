@@ -42,7 +42,9 @@ def chain(tmp_path_factory):
     assert len(rows) >= 2 and "0 left in the outbox" in r.stdout
     assert args[0] == "-o" and args[2] == "--http"
     port = int(args[3].rpartition(":")[2])
-    ground = Ground(Path(args[1]), port, extra_args=tuple(args[4:])).start()
+    # The tests open several browser contexts, each with its own pool of up to 6 connections and
+    # an event stream, all from 127.0.0.1: above the default per-address cap (8, docs/ground.md).
+    ground = Ground(Path(args[1]), port, extra_args=(*args[4:], "--max-per-ip", "32")).start()
     secrets = work / "demo" / "secrets"
     browser = Chromium(work)
     yield {"work": work, "ground": ground, "viewer_url": viewer_url, "base": f"http://127.0.0.1:{port}",

@@ -202,7 +202,7 @@ def test_full_disk_is_reported_as_full_and_recover_changes_nothing(tmp_path):
         r = queue("--root", str(root), "stats")  # read-only: works on a full disk
         assert r.returncode == 0 and "outbox 15/" in r.stdout, r.stderr
         r = queue("--root", str(root), "recover")
-        assert r.returncode == 4, r.stderr
+        assert r.returncode == 3, r.stderr  # a runtime failure (docs/cli.md), not bad input
         assert "disk full" in r.stderr and "nothing was changed" in r.stderr and r.stderr.count("\n") == 1
         assert (root / "outbox.db").read_bytes() == index_before
         assert not [n for n in os.listdir(root) if n.startswith("outbox.db.")]

@@ -153,8 +153,12 @@ def test_html_plots_render_in_headless_chromium(e2e, tmp_path):
     results = load_report(e2e["out"] / "report.json")["results"]
     expected = {f"{r['model_name']}@" + "+".join(x["target"] for x in results if x["measurement"] == r["measurement"])
                 for r in results}
-    assert len(expected) >= 2 and set(kinds) == expected
-    assert all(k == {"histogram", "cdf", "ops"} for k in kinds.values())
+    overlays = {k for k in kinds if " vs " in k}  # the FP32-vs-INT8 overlay, one per target
+    assert len(expected) >= 2 and set(kinds) - overlays == expected
+    targets = {x["target"] for x in results}
+    assert {k.rpartition("@")[2] for k in overlays} == targets, overlays
+    assert all(v == {"histogram", "cdf", "ops"} for k, v in kinds.items() if k not in overlays)
+    assert all(len(kinds[k]) == 1 for k in overlays)  # one CDF overlay of both models per target
     assert f'data-plots-rendered="{len(svgs)}"' in dom
 
 
