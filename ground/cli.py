@@ -135,8 +135,7 @@ def _run(p: argparse.ArgumentParser, a: argparse.Namespace) -> int:
                                 who="edge-ground mqtt", host=mqtt_at[0],
                                 tls_option="--mqtt-ca CA.pem") if mqtt_at else None
     except (SecretFileError, TLSConfigError, ValueError) as e:
-        print(f"edge-ground: error: {e}", file=sys.stderr)
-        return 2
+        return cli.fail("edge-ground", str(e))
     try:
         store = GroundStore(a.root, max_attempts=a.quarantine_after)
     except (OSError, sqlite3.Error) as e:

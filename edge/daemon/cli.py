@@ -114,9 +114,8 @@ def _main(a: argparse.Namespace, command: str) -> int:
     except ConfigError as e:
         if service:
             log.error("edge-daemon: %s", e)
-        else:
-            print(f"edge-daemon: error: {e}", file=sys.stderr)
-        return cli.EXIT_USAGE
+            return cli.EXIT_USAGE
+        return cli.fail(PROG, str(e))
     if command == "status":
         return show_status(Path(cfg.service.status_file), a.json)
     if a.check_config:

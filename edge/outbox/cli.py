@@ -202,15 +202,10 @@ def _run(a: argparse.Namespace) -> int:
                 return rc
         with Outbox(cfg) as box:
             return {"drain": cmd_drain, "purge": cmd_purge}[a.cmd](box, a, conf)
-    except OutboxCorrupt as e:
-        print(f"edge-queue: error: {e}", file=sys.stderr)
-        return cli.EXIT_RUNTIME
-    except OutboxDiskFull as e:
-        print(f"edge-queue: error: {e}", file=sys.stderr)
-        return cli.EXIT_RUNTIME
+    except (OutboxCorrupt, OutboxDiskFull) as e:
+        return cli.fail("edge-queue", str(e), cli.EXIT_RUNTIME)
     except (OutboxError, ValueError) as e:
-        print(f"edge-queue: error: {e}", file=sys.stderr)
-        return 2
+        return cli.fail("edge-queue", str(e))
 
 if __name__ == "__main__":
     sys.exit(main())
