@@ -53,7 +53,14 @@ from edge.evaluation.ocr import READERS, OcrError, WordCache, default_reader, ma
 from edge.evaluation.place import holm  # noqa: E402
 from edge.evaluation.sweeps import icdar_sweep, photo_sweep, recording_digest, write_recording  # noqa: E402
 from edge.host_cpu import host_line  # noqa: E402
-from edge.keyframes import BRIGHTNESS_SCORES, DEFAULT_BRIGHTNESS, SelectorConfig, VisualTriggerConfig  # noqa: E402
+from edge.keyframes import (  # noqa: E402
+    BRIGHTNESS_SCORES,
+    DEFAULT_BRIGHTNESS,
+    DEFAULT_SHARPNESS,
+    SHARPNESS_SCORES,
+    SelectorConfig,
+    VisualTriggerConfig,
+)
 from edge.keyframes.triggers import VISUAL_RULES  # noqa: E402
 from edge.replay.source import open_recording  # noqa: E402
 
@@ -151,6 +158,8 @@ def main() -> int:
                     help="every window frame competes (the paper as written), not only those showing new content")
     ap.add_argument("--brightness", default=DEFAULT_BRIGHTNESS, choices=BRIGHTNESS_SCORES,
                     help="sc_BR: exposure (mean lightness only, the default) or eq3 (the paper's formula)")
+    ap.add_argument("--sharpness", default=DEFAULT_SHARPNESS, choices=SHARPNESS_SCORES,
+                    help="sc_BL: laplacian (the paper's eq. 2) or relative (its share of the gradient energy)")
     ap.add_argument("--random-control", action="store_true",
                     help="add the control 'random': a random frame of each window quality competed over "
                          "(what moving a keyframe costs, whatever frame it moves to)")
@@ -204,7 +213,8 @@ def main() -> int:
         frames, words, words_of, fps, q_every, label = load(name)
         config = SelectorConfig(mode="full", fps=fps, max_window=args.max_window,
                                 visual=VisualTriggerConfig(rule=args.rule, max_frames=None),
-                                new_content_only=not args.paper_window, brightness=args.brightness)
+                                new_content_only=not args.paper_window, brightness=args.brightness,
+                                sharpness=args.sharpness)
         t0 = time.time()
         do_ocr = (words or words_of) is not None and reader is not None
         folds = args.folds or (3 if do_ocr else q_every)

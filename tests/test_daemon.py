@@ -66,6 +66,7 @@ def test_defaults_run_without_a_file():
     from edge.keyframes import SelectorConfig
 
     assert cfg.selection.brightness == SelectorConfig().brightness == "exposure"
+    assert cfg.selection.sharpness == SelectorConfig().sharpness
     assert cfg.selection.new_content_only == SelectorConfig().new_content_only
     assert cfg.selection.selector_config().visual.rule == SelectorConfig().visual.rule == "orb-slam2"
 
@@ -79,6 +80,7 @@ def test_defaults_run_without_a_file():
     ("[mavlink.rates]\nATTITUDE_QUAT = 10\n", "unknown message 'ATTITUDE_QUAT'"),
     ("[selection]\nmode = 'best'\n", "[selection] mode must be one of base, quality, semantic, full"),
     ("[selection]\nbrightness = 'contrast'\n", "[selection] brightness must be one of eq3, exposure"),
+    ("[selection]\nsharpness = 'tenengrad'\n", "[selection] sharpness must be one of laplacian, relative"),
     ("[selection]\nvisual_rule = 'every-second'\n", "[selection] visual_rule must be one of orb-slam2, timer"),
     ("[outbox]\nmax_bytes = -1\n", "[outbox] outbox.max_bytes"),
     ("[camera]\nsource = 3\nrate = 'fast'\n", "only for video files"),

@@ -48,9 +48,10 @@ def test_window_never_reaches_back_to_the_last_selection():
 def test_quality_prefers_sharp_and_well_exposed_frames():
     sharp = texture(1)[:120, :160]
     blurred = cv2.GaussianBlur(sharp, (0, 0), 3)
-    bl_sharp, br_sharp = quality_raw(sharp)
-    bl_blur, _ = quality_raw(blurred)
+    bl_sharp, br_sharp = quality_raw(sharp, sharpness="laplacian")  # eq. 2
+    bl_blur, _ = quality_raw(blurred, sharpness="laplacian")
     assert bl_sharp > 5 * bl_blur
+    assert quality_raw(sharp)[0] > 2 * quality_raw(blurred)[0]  # the default, relative
     over = np.clip(sharp.astype(int) + 120, 0, 255).astype(np.uint8)
     _, br_over = quality_raw(over)
     assert br_sharp > br_over
@@ -82,6 +83,26 @@ def test_exposure_score_does_not_prefer_a_washed_out_frame():
     assert dark_e < 0.8 * crisp_e
     with pytest.raises(ValueError, match="brightness"):
         KeyframeSelector(SelectorConfig(mode="quality", brightness="contrast"), None)
+
+
+def test_relative_sharpness_does_not_reward_more_detail_in_view_but_still_blur():
+    """Eq. 2 grows with the detail in view: the same texture over a quarter of an empty frame
+    scores well under half the full view (a car crossing an empty car park wins the window).
+    The relative score divides by the gradient energy: it ranks the two alike, and still marks
+    blur down."""
+    tex = texture(1)[:120, :160]
+    quarter = np.full_like(tex, 128)
+    quarter[30:90, 40:120] = tex[30:90, 40:120]
+    blurred = cv2.GaussianBlur(tex, (0, 0), 1.5)
+    views = {"full": tex, "quarter": quarter, "blur": blurred}
+    lap = {n: quality_raw(f, sharpness="laplacian")[0] for n, f in views.items()}
+    rel = {n: quality_raw(f, sharpness="relative")[0] for n, f in views.items()}
+    assert lap["quarter"] < 0.5 * lap["full"]
+    assert rel["quarter"] > 0.8 * rel["full"]
+    assert rel["blur"] < 0.8 * rel["full"] and lap["blur"] < 0.5 * lap["full"]
+    assert quality_raw(np.full_like(tex, 90), sharpness="relative")[0] == 0.0  # no gradient at all
+    with pytest.raises(ValueError, match="sharpness"):
+        KeyframeSelector(SelectorConfig(mode="quality", sharpness="tenengrad"), None)
 
 
 def test_semantic_score_penalises_text_on_the_border():

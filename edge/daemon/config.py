@@ -100,6 +100,7 @@ class SelectionSection:
     # false = the paper's candidate window as written (docs/keyframes.md, "New content only")
     new_content_only: bool = key(_SELECTOR.new_content_only, types=(bool,))
     brightness: str = key(_SELECTOR.brightness, types=(str,))  # docs/keyframes.md, "Scores"
+    sharpness: str = key(_SELECTOR.sharpness, types=(str,))  # docs/keyframes.md, "Scores"
     # the visual trigger: "orb-slam2" (NeedNewKeyFrame) or "timer" (also every fps frames); docs/keyframes.md
     visual_rule: str = key(_SELECTOR.visual.rule, types=(str,))
     t_min: float = key(_SELECTOR.pose.t_min, types=_NUMBER)
@@ -112,7 +113,7 @@ class SelectionSection:
             visual=VisualTriggerConfig(rule=self.visual_rule, max_frames=None),
             pose=PoseTriggerConfig(t_min=self.t_min, r_min=self.r_min, min_interval_s=self.min_interval_s),
             visual_fallback=True, max_window=self.max_window, track_width=self.track_width,
-            new_content_only=self.new_content_only, brightness=self.brightness,
+            new_content_only=self.new_content_only, brightness=self.brightness, sharpness=self.sharpness,
         )
 
     def validate(self) -> None:

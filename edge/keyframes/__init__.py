@@ -4,7 +4,14 @@ Entry point: :class:`KeyframeSelector` (streaming, one frame at a time), used by
 ``edge-replay`` and the daemon so recorded and live flights run the same code path.
 """
 
-from edge.keyframes.quality import BRIGHTNESS_SCORES, DEFAULT_BRIGHTNESS, normalise_in_window, quality_raw
+from edge.keyframes.quality import (
+    BRIGHTNESS_SCORES,
+    DEFAULT_BRIGHTNESS,
+    DEFAULT_SHARPNESS,
+    SHARPNESS_SCORES,
+    normalise_in_window,
+    quality_raw,
+)
 from edge.keyframes.selector import BASE_TRIGGER_STAGES, MODES, STAGES, Keyframe, KeyframeSelector, SelectorConfig
 from edge.keyframes.semantic import semantic_scores
 from edge.keyframes.triggers import (
@@ -22,7 +29,9 @@ __all__ = [
     "BASE_TRIGGER_STAGES",
     "BRIGHTNESS_SCORES",
     "DEFAULT_BRIGHTNESS",
+    "DEFAULT_SHARPNESS",
     "MODES",
+    "SHARPNESS_SCORES",
     "STAGES",
     "TRIGGERS",
     "VISUAL_RULES",

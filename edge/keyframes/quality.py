@@ -1,6 +1,8 @@
 """Image-quality score of the paper (§III-A, eqs. 1–3), computed on a 112×112 copy.
 
-sc_BL (eq. 2) is the energy of the Laplacian: sharp frames have strong second derivatives.
+sc_BL (eq. 2) is the energy of the Laplacian: sharp frames have strong second derivatives;
+``sharpness="relative"`` (the default) divides it by the gradient energy, so that more detail in
+view does not count as sharper (see :func:`blur_raw`).
 sc_BR (eq. 3) is 1 / Σ (L − mid)², L being LAB lightness: the further pixels sit from mid-scale
 (over- or under-exposed), the lower the score; ``brightness="exposure"`` scores the mean lightness
 only (see :func:`brightness_raw`). Both are raw per frame; :func:`normalise_in_window`
@@ -15,7 +17,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-__all__ = ["QUALITY_SIZE", "BRIGHTNESS_SCORES", "quality_raw", "normalise_in_window"]
+__all__ = ["QUALITY_SIZE", "BRIGHTNESS_SCORES", "SHARPNESS_SCORES", "quality_raw", "normalise_in_window"]
 
 QUALITY_SIZE = (112, 112)
 _MID_L = 127.5  # OpenCV's 8-bit LAB stores L·255/100, so mid-scale is 127.5
@@ -26,11 +28,29 @@ BRIGHTNESS_SCORES = ("eq3", "exposure")
 # Not eq. 3: on the recordings measured, eq. 3's contrast penalty made the selection worse than the
 # V-SLAM's own keyframes for relocalisation, and exposure did not (docs/keyframes.md, "Scores").
 DEFAULT_BRIGHTNESS = "exposure"
+SHARPNESS_SCORES = ("laplacian", "relative")
+# Not eq. 2: on the hover video eq. 2 moved keyframes onto the car crossing an empty car park and
+# relocalisation got worse than with the V-SLAM's own keyframes; relative did not (docs/keyframes.md).
+DEFAULT_SHARPNESS = "relative"
 
 
-def blur_raw(gray112: np.ndarray) -> float:
+def blur_raw(gray112: np.ndarray, score: str = DEFAULT_SHARPNESS) -> float:
+    """sc_BL of a 112×112 grey frame. ``laplacian``: mean Laplacian², eq. 2. ``relative``: the
+    same divided by the mean squared (Sobel) gradient.
+
+    Eq. 2 grows with how much detail a frame shows as well as with how sharp it is, so in a
+    window where a car drives across an empty car park it picks the frame with the car in the
+    middle, not the sharpest view of the place. Blur removes the high frequencies first, so the
+    Laplacian's share of the gradient energy falls with blur but stays put when more of the same
+    kind of detail comes into view."""
     lap = cv2.Laplacian(gray112, cv2.CV_32F)
-    return cv2.norm(lap, cv2.NORM_L2SQR) / lap.size  # mean(lap²) without numpy's temporaries
+    energy = cv2.norm(lap, cv2.NORM_L2SQR) / lap.size  # mean(lap²) without numpy's temporaries
+    if score == "laplacian":
+        return energy
+    gx = cv2.Sobel(gray112, cv2.CV_32F, 1, 0)
+    gy = cv2.Sobel(gray112, cv2.CV_32F, 0, 1)
+    grad = (cv2.norm(gx, cv2.NORM_L2SQR) + cv2.norm(gy, cv2.NORM_L2SQR)) / lap.size
+    return energy / grad if grad > 0 else 0.0
 
 
 def brightness_raw(bgr112: np.ndarray, score: str = DEFAULT_BRIGHTNESS) -> float:
@@ -49,14 +69,15 @@ def brightness_raw(bgr112: np.ndarray, score: str = DEFAULT_BRIGHTNESS) -> float
     return 1.0 / (1.0 + float(np.mean(lum * lum)))
 
 
-def quality_raw(bgr: np.ndarray, brightness: str = DEFAULT_BRIGHTNESS) -> tuple[float, float]:
+def quality_raw(bgr: np.ndarray, brightness: str = DEFAULT_BRIGHTNESS,
+                sharpness: str = DEFAULT_SHARPNESS) -> tuple[float, float]:
     """(sc_BL, sc_BR) of a BGR (or grey) frame of any size; resized to 112×112 here when needed."""
     if bgr.ndim == 2:
         bgr = cv2.cvtColor(bgr, cv2.COLOR_GRAY2BGR)
     if (bgr.shape[1], bgr.shape[0]) != QUALITY_SIZE:
         bgr = cv2.resize(bgr, QUALITY_SIZE, interpolation=cv2.INTER_AREA)
     gray = cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY)
-    return blur_raw(gray), brightness_raw(bgr, brightness)
+    return blur_raw(gray, sharpness), brightness_raw(bgr, brightness)
 
 
 def normalise_in_window(blur: np.ndarray, bright: np.ndarray) -> np.ndarray:

@@ -37,7 +37,9 @@ import numpy as np
 from edge.keyframes.quality import (
     BRIGHTNESS_SCORES,
     DEFAULT_BRIGHTNESS,
+    DEFAULT_SHARPNESS,
     QUALITY_SIZE,
+    SHARPNESS_SCORES,
     blur_raw,
     brightness_raw,
     normalise_in_window,
@@ -115,6 +117,8 @@ class SelectorConfig:
     # sc_BR: "exposure" (mean lightness only, see quality.brightness_raw) or "eq3" (the paper's
     # formula, which also marks contrast down)
     brightness: str = DEFAULT_BRIGHTNESS
+    # sc_BL: "laplacian" (eq. 2) or "relative" (its share of the gradient energy, see quality.blur_raw)
+    sharpness: str = DEFAULT_SHARPNESS
 
     def validate(self) -> None:
         """The one set of rules (the daemon's [selection] is checked by it too); one line naming the key."""
@@ -130,6 +134,8 @@ class SelectorConfig:
             raise ValueError(f"border must be in [0, 0.5), got {self.border!r}")
         if self.brightness not in BRIGHTNESS_SCORES:
             raise ValueError(f"brightness must be one of {', '.join(BRIGHTNESS_SCORES)}, got {self.brightness!r}")
+        if self.sharpness not in SHARPNESS_SCORES:
+            raise ValueError(f"sharpness must be one of {', '.join(SHARPNESS_SCORES)}, got {self.sharpness!r}")
         self.visual.validate()
         self.pose.validate()
 
@@ -280,7 +286,7 @@ class KeyframeSelector:
         g112 = cv2.cvtColor(q112, cv2.COLOR_BGR2GRAY)
         lay = layout(g112) if cfg.new_content_only else None
         s = self._tock("quality_copy", s)
-        blur = blur_raw(g112)
+        blur = blur_raw(g112, cfg.sharpness)
         s = self._tock("blur", s)
         bright = brightness_raw(q112, cfg.brightness)
         self._tock("brightness", s)

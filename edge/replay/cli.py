@@ -29,7 +29,9 @@ from edge.keyframes import (
     BRIGHTNESS_SCORES,
     VISUAL_RULES,
     DEFAULT_BRIGHTNESS,
+    DEFAULT_SHARPNESS,
     MODES,
+    SHARPNESS_SCORES,
     KeyframeSelector,
     PoseTriggerConfig,
     SelectorConfig,
@@ -93,6 +95,9 @@ def build_parser() -> cli.Parser:
     p.add_argument("--brightness", choices=BRIGHTNESS_SCORES, default=DEFAULT_BRIGHTNESS,
                    help="brightness score: exposure (mean lightness only, the default) or eq3 (the paper's "
                         "formula, which also marks contrast down)")
+    p.add_argument("--sharpness", choices=SHARPNESS_SCORES, default=DEFAULT_SHARPNESS,
+                   help="sharpness score: laplacian (the paper's eq. 2, Laplacian energy) or relative (the "
+                        "Laplacian's share of the gradient energy: blind to how much detail is in view)")
     p.add_argument("--threads", type=_number(int, 1), default=2, help="ONNX Runtime intra-op threads (spinning off)")
     p.add_argument("--realtime", action="store_true", help="deliver frames at the recording's own rate")
     p.add_argument("--limit", type=_number(int, 1), help="stop after this many frames (default: all)")
@@ -125,8 +130,8 @@ def _fail(msg: str) -> int:
 
 def _flag_names(message: str) -> str:
     """``max_window must be > 0`` -> ``--max-window must be > 0``: say it as the user typed it."""
-    return re.sub(r"\b(max_window|border|fps|mode|trigger|brightness)\b", lambda m: "--" + m.group(1).replace("_", "-"),
-                  message)
+    return re.sub(r"\b(max_window|border|fps|mode|trigger|brightness|sharpness)\b",
+                  lambda m: "--" + m.group(1).replace("_", "-"), message)
 
 
 def _words(arg: str | None) -> list[str] | None:
@@ -153,7 +158,8 @@ def _run(args: argparse.Namespace) -> int:
         SelectorConfig(mode=args.mode, trigger=args.trigger, fps=args.fps or 25.0, max_window=args.max_window,
                        border=args.border, visual=VisualTriggerConfig(rule=args.rule, max_frames=None),
                        pose=PoseTriggerConfig(t_min=args.t_min, r_min=args.r_min),
-                       new_content_only=not args.paper_window, brightness=args.brightness).validate()
+                       new_content_only=not args.paper_window, brightness=args.brightness,
+                       sharpness=args.sharpness).validate()
         budgets = [float(b) for b in args.budgets.split(",") if b.strip()]
         if not budgets or any(not 0 < b <= 100 for b in budgets):
             raise ValueError(f"--budgets must be percentages in (0, 100], got {args.budgets!r}")
@@ -219,7 +225,7 @@ def _run(args: argparse.Namespace) -> int:
         mode=args.mode, trigger=args.trigger, fps=rec.fps, max_window=args.max_window, border=args.border,
         visual=VisualTriggerConfig(rule=args.rule, max_frames=None),
         pose=PoseTriggerConfig(t_min=args.t_min, r_min=args.r_min),
-        new_content_only=not args.paper_window, brightness=args.brightness,
+        new_content_only=not args.paper_window, brightness=args.brightness, sharpness=args.sharpness,
     )
     out = Path(args.out)
     try:
@@ -291,7 +297,8 @@ def _run(args: argparse.Namespace) -> int:
             "input_size": list(segmenter.info.input_size), "threads": segmenter.threads},
         "model_frames": selector.model_frames, "model_calls": selector.model_calls,
         "latency_bound_frames": selector.latency_bound_frames, "max_window": args.max_window,
-        "brightness": args.brightness, "new_content_only": not args.paper_window,
+        "brightness": args.brightness, "sharpness": args.sharpness,
+        "new_content_only": not args.paper_window,
         "cpu_ms_per_frame": round(1000 * cpu / n, 3), "wall_ms_per_frame": round(1000 * wall / n, 3),
         "stage_cpu_ms_per_frame": {k: round(v, 3) for k, v in selector.cost_per_frame_ms().items()},
         "tlog": None if poses is None else {"path": poses.path, "time_offset": args.time_offset,
