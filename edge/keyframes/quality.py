@@ -35,7 +35,7 @@ DEFAULT_SHARPNESS = "relative"
 
 
 def blur_raw(gray112: np.ndarray, score: str = DEFAULT_SHARPNESS) -> float:
-    """sc_BL of a 112×112 grey frame. ``laplacian``: mean Laplacian², eq. 2. ``relative``: the
+    """sc_BL of a 112×112 grey uint8 frame. ``laplacian``: mean Laplacian², eq. 2. ``relative``: the
     same divided by the mean squared (Sobel) gradient.
 
     Eq. 2 grows with how much detail a frame shows as well as with how sharp it is, so in a
@@ -43,12 +43,13 @@ def blur_raw(gray112: np.ndarray, score: str = DEFAULT_SHARPNESS) -> float:
     middle, not the sharpest view of the place. Blur removes the high frequencies first, so the
     Laplacian's share of the gradient energy falls with blur but stays put when more of the same
     kind of detail comes into view."""
-    lap = cv2.Laplacian(gray112, cv2.CV_32F)
+    # 8-bit input: the Laplacian and the 3×3 Sobel fit int16 exactly, and cv2.norm sums squares
+    # in double, so int16 gives the float results at half the cost.
+    lap = cv2.Laplacian(gray112, cv2.CV_16S)
     energy = cv2.norm(lap, cv2.NORM_L2SQR) / lap.size  # mean(lap²) without numpy's temporaries
     if score == "laplacian":
         return energy
-    gx = cv2.Sobel(gray112, cv2.CV_32F, 1, 0)
-    gy = cv2.Sobel(gray112, cv2.CV_32F, 0, 1)
+    gx, gy = cv2.spatialGradient(gray112)  # Sobel 3×3 in x and y, one pass
     grad = (cv2.norm(gx, cv2.NORM_L2SQR) + cv2.norm(gy, cv2.NORM_L2SQR)) / lap.size
     return energy / grad if grad > 0 else 0.0
 
