@@ -139,7 +139,18 @@ def test_keyframes_appear_live_and_a_click_shows_the_detail(chain):
     tab.click(f'#track circle.kf[data-id="{k["id"]}"]')
     tab.wait(f"document.getElementById('detail-title').textContent.endsWith({json.dumps(k['id'])})", 10,
              "the track point's keyframe")
-    tab.click(f'#grid .tile[data-id="{new_id}"]')
+    # The grid is re-rendered when the live list refreshes; a click whose press and release
+    # straddle that lands on a replaced node and is lost (seen on a loaded 2-core box), so the
+    # click is repeated until the detail shows the new keyframe, at most three times.
+    title = f"document.getElementById('detail-title').textContent.endsWith({json.dumps(new_id)})"
+    for _ in range(3):
+        tab.click(f'#grid .tile[data-id="{new_id}"]')
+        try:
+            tab.wait(title, 5, "the new keyframe's detail")
+            break
+        except TimeoutError:
+            continue
+    tab.wait(title, 1, "the new keyframe's detail")
     tab.wait("!document.getElementById('detail-words').hidden", 10, "the words read")
     assert tab.eval("[...document.querySelectorAll('#words li')].map(li => li.textContent)") == ["EXIT"]
     tab.wait("document.getElementById('detail-mask').naturalWidth === 160 && !document.getElementById('detail-mask').hidden",
