@@ -134,6 +134,16 @@ def _flag_names(message: str) -> str:
                   lambda m: "--" + m.group(1).replace("_", "-"), message)
 
 
+def _selector_config(args: argparse.Namespace, fps: float) -> SelectorConfig:
+    """The selection settings the flags give (checked before any file is opened, used after)."""
+    return SelectorConfig(
+        mode=args.mode, trigger=args.trigger, fps=fps, max_window=args.max_window, border=args.border,
+        visual=VisualTriggerConfig(rule=args.rule, max_frames=None),
+        pose=PoseTriggerConfig(t_min=args.t_min, r_min=args.r_min),
+        new_content_only=not args.paper_window, brightness=args.brightness, sharpness=args.sharpness,
+    )
+
+
 def _words(arg: str | None) -> list[str] | None:
     if not arg:
         return None
@@ -155,11 +165,7 @@ def main(argv: list[str] | None = None) -> int:
 def _run(args: argparse.Namespace) -> int:
     cv2.setNumThreads(1)  # small per-frame images: OpenCV's worker threads only add overhead
     try:  # the selection settings first: they need no file
-        SelectorConfig(mode=args.mode, trigger=args.trigger, fps=args.fps or 25.0, max_window=args.max_window,
-                       border=args.border, visual=VisualTriggerConfig(rule=args.rule, max_frames=None),
-                       pose=PoseTriggerConfig(t_min=args.t_min, r_min=args.r_min),
-                       new_content_only=not args.paper_window, brightness=args.brightness,
-                       sharpness=args.sharpness).validate()
+        _selector_config(args, args.fps or 25.0).validate()
         budgets = [float(b) for b in args.budgets.split(",") if b.strip()]
         if not budgets or any(not 0 < b <= 100 for b in budgets):
             raise ValueError(f"--budgets must be percentages in (0, 100], got {args.budgets!r}")
@@ -221,12 +227,7 @@ def _run(args: argparse.Namespace) -> int:
             except (OcrError, OSError) as exc:
                 return _fail(str(exc))
 
-    config = SelectorConfig(
-        mode=args.mode, trigger=args.trigger, fps=rec.fps, max_window=args.max_window, border=args.border,
-        visual=VisualTriggerConfig(rule=args.rule, max_frames=None),
-        pose=PoseTriggerConfig(t_min=args.t_min, r_min=args.r_min),
-        new_content_only=not args.paper_window, brightness=args.brightness, sharpness=args.sharpness,
-    )
+    config = _selector_config(args, rec.fps)
     out = Path(args.out)
     try:
         (out / "keyframes").mkdir(parents=True, exist_ok=True)
