@@ -22,6 +22,7 @@ from edge.keyframes import (
     semantic_scores,
 )
 from edge.pose import Pose, quat_from_euler
+from edge.keyframes.selector import LIGHT_CHANGE
 from helpers import make_red_text_model, pan, texture
 
 
@@ -369,3 +370,31 @@ def test_new_content_test_ignores_exposure_and_blur():
     kf = out[1]
     assert kf.window == (16, 27) and kf.frame != 24
     assert sorted(r["index"] for r in records if r.get("window_of") == 24) == list(range(16, 28))
+
+
+@pytest.mark.parametrize("lit_after", [40, 22])
+def test_a_light_switched_on_is_new_content_but_a_passing_bright_frame_is_not(lit_after):
+    """The same view under one light until frame 19 and a brighter one from 20, where the V-SLAM
+    keyframes (the shared text video's lightbox: grey level 118 -> 165). The frames under the old
+    light are the better exposed and sharper ones, so quality alone answers the new view with a
+    copy of the old one. While the new light stays on, frames from before 20 must not compete;
+    when the view returns to the old light within the window (bright only 20-21: a passing
+    exposure change, as far as the window can tell), the old-light frames win again."""
+    # A slow pan over coarse structure, so the frames before 20 show the base keyframe's view.
+    coarse = cv2.resize(np.random.default_rng(3).integers(0, 256, (10, 56), dtype=np.uint8), (900, 160),
+                        interpolation=cv2.INTER_CUBIC)
+    tex = cv2.cvtColor(cv2.addWeighted(coarse, 0.7, texture(3)[:, :, 0], 0.3, 0), cv2.COLOR_GRAY2BGR)
+    frames = [pan(tex, i, speed=2) for i in range(40)]
+    for i in range(20, lit_after):
+        frames[i] = cv2.GaussianBlur(cv2.convertScaleAbs(frames[i], alpha=1.0, beta=45), (0, 0), 1.0)
+    assert cv2.mean(frames[20])[0] - cv2.mean(frames[19])[0] > 2 * LIGHT_CHANGE
+    sel = KeyframeSelector(SelectorConfig(mode="quality"), trigger=Scripted([0, 20]))
+    out = [k for i, f in enumerate(frames) for k in sel.push(f, i / 25.0)] + sel.finish()
+    kf = out[1]
+    assert kf.base_frame == 20 and kf.window == (14, 23)
+    if lit_after == 40:
+        assert 20 <= kf.frame <= 23  # the new light, which the base keyframe was made for
+    else:
+        assert kf.frame not in (20, 21)  # a frame under the steady light
+    paper = KeyframeSelector(SelectorConfig(mode="quality", new_content_only=False), trigger=Scripted([0, 20]))
+    assert ([k for i, f in enumerate(frames) for k in paper.push(f, i / 25.0)] + paper.finish())[1].frame < 20

@@ -89,6 +89,12 @@ def halvings(img: np.ndarray, min_width: int) -> list[np.ndarray]:
     return out
 
 
+# A change of mean grey level (0-255) between the last selected and the base keyframe that counts
+# as new light on the view for the new-content test (a lamp, a door, the sun out; the shared text
+# video's lightbox goes from 118 to 165 and back).
+LIGHT_CHANGE = 16.0
+
+
 def layout(gray112: np.ndarray) -> np.ndarray:
     """What a frame shows, blind to how well: its 112×112 grey copy at 28×28, zero mean, unit
     variance. At 28×28 motion blur and sharpness barely register and the normalisation removes
@@ -190,6 +196,7 @@ class _Entry:
     brightness: float
     half: np.ndarray | None = None  # the frame at half size, when push made one (the model may start from it)
     layout: np.ndarray | None = None  # see layout(), for the new-content test
+    lightness: float = 0.0  # mean grey level of the quality copy, for the new-content test
     source_frame: int | None = None
 
 
@@ -228,6 +235,7 @@ class KeyframeSelector:
         self._pending: deque[tuple[int, str]] = deque()
         self._last_selected: int | None = None
         self._last_layout: np.ndarray | None = None
+        self._last_lightness = 0.0
         self._first: int | None = None
         self._index = -1
         self.frames = 0
@@ -285,13 +293,18 @@ class KeyframeSelector:
         q112 = downscale(small, *QUALITY_SIZE)
         g112 = cv2.cvtColor(q112, cv2.COLOR_BGR2GRAY)
         lay = layout(g112) if cfg.new_content_only else None
+        light = cv2.mean(g112)[0] if cfg.new_content_only else 0.0
         s = self._tock("quality_copy", s)
         blur = blur_raw(g112, cfg.sharpness)
         s = self._tock("blur", s)
         bright = brightness_raw(q112, cfg.brightness)
         self._tock("brightness", s)
 
-        self._buffer.append(_Entry(idx, float(t), frame_bgr, pose, blur, bright, half, lay, source_frame))
+        if self._last_selected is None and idx == self._first:
+            # Before any keyframe is kept, what was already seen is the stream's first frame (the
+            # view the V-SLAM started from): the new-content test of the first window is against it.
+            self._last_layout, self._last_lightness = lay, light
+        self._buffer.append(_Entry(idx, float(t), frame_bgr, pose, blur, bright, half, lay, light, source_frame))
         if self.on_frame is not None:
             self.on_frame(
                 {"index": idx, "t": float(t), "blur": blur, "brightness": bright, "base": reason,
@@ -329,7 +342,9 @@ class KeyframeSelector:
 
     def _selected(self, kf: Keyframe) -> None:
         self._last_selected = kf.frame
-        self._last_layout = next((e.layout for e in self._buffer if e.index == kf.frame), None)
+        kept = next((e for e in self._buffer if e.index == kf.frame), None)
+        self._last_layout = None if kept is None else kept.layout
+        self._last_lightness = 0.0 if kept is None else kept.lightness
         self.selected_count += 1
 
     # -- selection -----------------------------------------------------------------------------
@@ -421,13 +436,32 @@ class KeyframeSelector:
         the last keyframe's view. A frame competes only when its layout (:func:`layout`) is at
         least as close to the base keyframe's as to the last selected keyframe's. After a gradual
         change (a moving camera) nearly every frame passes; the base frame always does.
+
+        The layout is blind to exposure, so a light switched on (the same view, lit) passes it.
+        When the light changed for good (the base keyframe differs from the last selected one by
+        more than ``LIGHT_CHANGE`` grey levels, and the window's last frame is still lit like the
+        base), a frame from before the base must also be at least as close to the base's mean
+        grey level as to the last selected one's: the old light is the old view. A passing
+        exposure fault (a dark or blown-out base frame the next frames recover from) keeps the
+        earlier frames in, so the quality score can replace the faulty frame.
         """
         ref = self._last_layout
-        b = next((e.layout for e in cands if e.index == base), None)
-        if ref is None or b is None:
+        b = next((e for e in cands if e.index == base), None)
+        if ref is None or b is None or b.layout is None:
             return cands
-        return [e for e in cands if e.index == base or e.layout is None
-                or float(np.abs(e.layout - b).sum()) <= float(np.abs(e.layout - ref).sum())]
+        ref_light, last = self._last_lightness, cands[-1]
+        lasting = (abs(b.lightness - ref_light) > LIGHT_CHANGE
+                   and abs(last.lightness - b.lightness) <= abs(last.lightness - ref_light))
+
+        def admissible(e: _Entry) -> bool:
+            if e.index == base or e.layout is None:
+                return True
+            if float(np.abs(e.layout - b.layout).sum()) > float(np.abs(e.layout - ref).sum()):
+                return False
+            return not (lasting and e.index < base
+                        and abs(e.lightness - b.lightness) > abs(e.lightness - ref_light))
+
+        return [e for e in cands if admissible(e)]
 
     def _model_source(self, e: _Entry) -> np.ndarray:
         """The half-size copy when it still covers the model's input (area-resizing a quarter of
