@@ -31,6 +31,8 @@ import time
 from dataclasses import fields, replace
 from pathlib import Path
 
+import cv2
+
 from edge.daemon import build
 from edge.daemon.build import DaemonError
 from edge.daemon.config import ConfigError, DaemonConfig, load_config, preflight
@@ -74,6 +76,10 @@ class Daemon:
 
     def setup(self) -> None:
         cfg = self.config
+        # One OpenCV thread: the selector's per-frame images are small, and OpenCV's pool of
+        # workers spinning in sched_yield between them cost the daemon about a fifth of its CPU
+        # (perf, 720p30 on 2 cores); ONNX Runtime keeps its own threads for the model.
+        cv2.setNumThreads(1)
         self.notifier.extend_timeout(60)  # model load and device open can be slow on a cold board
         if cfg.selection.mode in ("semantic", "full"):
             self.segmenter = build.load_segmenter(cfg.model, self.inference_threads, self.cpus)
