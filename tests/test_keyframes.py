@@ -21,8 +21,8 @@ from edge.keyframes import (
     quality_raw,
     semantic_scores,
 )
-from edge.pose import Pose, quat_from_euler
 from edge.keyframes.selector import LIGHT_CHANGE
+from edge.pose import Pose, quat_from_euler
 from helpers import make_red_text_model, pan, texture
 
 

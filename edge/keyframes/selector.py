@@ -234,8 +234,9 @@ class KeyframeSelector:
         self._buffer: deque[_Entry] = deque(maxlen=cfg.max_window)
         self._pending: deque[tuple[int, str]] = deque()
         self._last_selected: int | None = None
-        self._last_layout: np.ndarray | None = None
-        self._last_lightness = 0.0
+        # (layout, mean grey) of what was already seen, for the new-content test: the last
+        # selected keyframe, and before any the stream's first frame (the view the V-SLAM started from)
+        self._seen: tuple[np.ndarray, float] | None = None
         self._first: int | None = None
         self._index = -1
         self.frames = 0
@@ -300,10 +301,8 @@ class KeyframeSelector:
         bright = brightness_raw(q112, cfg.brightness)
         self._tock("brightness", s)
 
-        if self._last_selected is None and idx == self._first:
-            # Before any keyframe is kept, what was already seen is the stream's first frame (the
-            # view the V-SLAM started from): the new-content test of the first window is against it.
-            self._last_layout, self._last_lightness = lay, light
+        if idx == self._first and lay is not None:
+            self._seen = (lay, light)
         self._buffer.append(_Entry(idx, float(t), frame_bgr, pose, blur, bright, half, lay, light, source_frame))
         if self.on_frame is not None:
             self.on_frame(
@@ -343,8 +342,7 @@ class KeyframeSelector:
     def _selected(self, kf: Keyframe) -> None:
         self._last_selected = kf.frame
         kept = next((e for e in self._buffer if e.index == kf.frame), None)
-        self._last_layout = None if kept is None else kept.layout
-        self._last_lightness = 0.0 if kept is None else kept.lightness
+        self._seen = None if kept is None or kept.layout is None else (kept.layout, kept.lightness)
         self.selected_count += 1
 
     # -- selection -----------------------------------------------------------------------------
@@ -445,11 +443,10 @@ class KeyframeSelector:
         exposure fault (a dark or blown-out base frame the next frames recover from) keeps the
         earlier frames in, so the quality score can replace the faulty frame.
         """
-        ref = self._last_layout
         b = next((e for e in cands if e.index == base), None)
-        if ref is None or b is None or b.layout is None:
+        if self._seen is None or b is None or b.layout is None:
             return cands
-        ref_light, last = self._last_lightness, cands[-1]
+        (ref, ref_light), last = self._seen, cands[-1]
         lasting = (abs(b.lightness - ref_light) > LIGHT_CHANGE
                    and abs(last.lightness - b.lightness) <= abs(last.lightness - ref_light))
 
