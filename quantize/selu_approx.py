@@ -83,31 +83,35 @@ def _code_range(dtype) -> np.ndarray:
     return np.arange(info.min, info.max + 1)
 
 
-def _out_codes(site: dict, y: np.ndarray) -> np.ndarray:
-    info = np.iinfo(site["dtype"])
-    return np.clip(np.rint(y / site["out_scale"]) + site["out_zero"], info.min, info.max)
-
-
 def fit_slope(site: dict, weights: np.ndarray | None = None, fit_floor: bool = False) -> tuple[float, float, float, int]:
     """(s, rms error with s, rms error with s = alpha, output zero point) for one site, errors in
     output codes against the float SELU; ``weights``: the input code histogram (uniform when None).
     ``fit_floor``: also try raising the floor (a lower output zero point: the Q range keeps its
-    scale and gains headroom above), which lets the line bend off earlier like the exponential."""
+    scale and gains headroom above), which lets the line bend off earlier like the exponential.
+
+    Every (zero point, factor) pair is scored at once: the rounded line does not depend on the
+    zero point, only its clipping does (a Python loop over the pairs took 0.6 s a site)."""
+    info = np.iinfo(site["dtype"])
     c = _code_range(site["dtype"])
-    lo = int(np.iinfo(site["dtype"]).min)
+    lo = int(info.min)
     w = np.ones(c.size) if weights is None or weights.sum() <= 0 else np.asarray(weights, dtype=np.float64)
     x = site["in_scale"] * (c - site["in_zero"])
     g, a = site["gamma"], site["alpha"]
     exact = np.where(x > 0, g * x, g * a * np.expm1(np.minimum(x, 0.0))) / site["out_scale"]
     z0 = site["out_zero"]
-    zeros = range(z0, max(lo, z0 - (z0 - lo) // 2) - 1, -1) if fit_floor else [z0]
+    zeros = np.arange(z0, max(lo, z0 - (z0 - lo) // 2) - 1, -1) if fit_floor else np.array([z0])
 
-    def rms(f, z):
-        y = _out_codes({**site, "out_zero": z}, np.where(x > 0, g * x, g * a * f * x)) - z
-        return float(np.sqrt((w * (y - exact) ** 2).sum() / w.sum()))
+    def rms(factors: np.ndarray, zs: np.ndarray) -> np.ndarray:
+        """(len(zs), len(factors)) rms errors; z-major like the search order (ties: the first)."""
+        line = np.rint(np.where(x > 0, g * x, g * a * factors[:, None] * x) / site["out_scale"])
+        z = zs[:, None, None]
+        y = np.clip(line[None] + z, info.min, info.max) - z
+        return np.sqrt((w * (y - exact) ** 2).sum(axis=-1) / w.sum())
 
-    best = min(((rms(f, z), f, z) for z in zeros for f in _FACTORS), key=lambda t: t[0])
-    return float(a * best[1]), best[0], rms(1.0, z0), int(best[2])
+    err = rms(_FACTORS, zeros)
+    zi, fi = np.unravel_index(int(np.argmin(err)), err.shape)
+    return (float(a * _FACTORS[fi]), float(err[zi, fi]), float(rms(np.array([1.0]), np.array([z0]))[0, 0]),
+            int(zeros[zi]))
 
 
 def _code_histograms(model: onnx.ModelProto, sites: list[dict], inputs, input_name: str) -> dict[str, np.ndarray]:
