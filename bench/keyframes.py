@@ -3,7 +3,8 @@
 Targets, on a host without VNNI at 2 threads: the base trigger (the tracking image and the
 visual trigger: what a V-SLAM front end pays anyway) <= 2 ms of CPU per frame, and selection
 (everything `full` adds: the quality copy and scores, the model and its preparation, the choice)
-<= 3 ms per frame beyond it.
+<= 3 ms per frame beyond it. A second verdict line uses the issue's own split, where "resize" (the
+halvings and the tracking image) is a stage apart from the base trigger and counts with selection.
 
 The shared text video is decoded into memory first (decode excluded), then every mode runs over it
 side by side in this one run, with ONNX Runtime on 2 intra-op threads, spinning off, one inter-op
@@ -133,6 +134,14 @@ def main() -> int:
                     print(f"  targets: base trigger {st['base_trigger']:.2f} <= {TARGET_BASE_TRIGGER_MS:g} ms: "
                           f"{'MET' if ok_b else 'NOT met'}; selection beyond it {st['selection']:.2f} <= "
                           f"{TARGET_SELECTION_MS:g} ms: {'MET' if ok_s else 'NOT met'}")
+                    # The issue's own stage list names "resize" apart from "base trigger"; by that
+                    # split the tracking image counts with selection. Printed beside ours, which
+                    # is the stricter for the trigger.
+                    trig, sel_r = st["trigger"], st["selection"] + st["resize"]
+                    print(f"  by the issue's split (resize with selection): trigger {trig:.2f} <= "
+                          f"{TARGET_BASE_TRIGGER_MS:g} ms: {'MET' if trig <= TARGET_BASE_TRIGGER_MS else 'NOT met'}; "
+                          f"selection with resize {sel_r:.2f} <= {TARGET_SELECTION_MS:g} ms: "
+                          f"{'MET' if sel_r <= TARGET_SELECTION_MS else 'NOT met'}")
     print(f"load average after: {' / '.join(f'{x:.2f}' for x in os.getloadavg())}")
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=1))
