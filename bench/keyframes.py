@@ -50,6 +50,10 @@ TARGET_SELECTION_MS = 3.0
 TARGET_BASE_TRIGGER_MS = 2.0
 
 
+def verdict(value: float, target: float) -> str:
+    return "MET" if value <= target else "NOT met"
+
+
 def find_model() -> str | None:
     for pattern in ("models/mininet-text/selection.int8.onnx", "build/selection/model.int8.onnx", "models/*/model.int8.onnx",
                     "models/*/*/model.int8.onnx", "models/*/model.onnx", "models/*/*/model.onnx"):
@@ -129,19 +133,15 @@ def main() -> int:
                       + (f" | model on {best['model_frames']} frames in {best['model_calls']} batches, "
                          f"{per_model:.1f} ms CPU per model frame" if best["model_frames"] else ""))
                 if mode == "full":
-                    ok_b = st["base_trigger"] <= TARGET_BASE_TRIGGER_MS
-                    ok_s = st["selection"] <= TARGET_SELECTION_MS
-                    print(f"  targets: base trigger {st['base_trigger']:.2f} <= {TARGET_BASE_TRIGGER_MS:g} ms: "
-                          f"{'MET' if ok_b else 'NOT met'}; selection beyond it {st['selection']:.2f} <= "
-                          f"{TARGET_SELECTION_MS:g} ms: {'MET' if ok_s else 'NOT met'}")
-                    # The issue's own stage list names "resize" apart from "base trigger"; by that
-                    # split the tracking image counts with selection. Printed beside ours, which
-                    # is the stricter for the trigger.
-                    trig, sel_r = st["trigger"], st["selection"] + st["resize"]
-                    print(f"  by the issue's split (resize with selection): trigger {trig:.2f} <= "
-                          f"{TARGET_BASE_TRIGGER_MS:g} ms: {'MET' if trig <= TARGET_BASE_TRIGGER_MS else 'NOT met'}; "
-                          f"selection with resize {sel_r:.2f} <= {TARGET_SELECTION_MS:g} ms: "
-                          f"{'MET' if sel_r <= TARGET_SELECTION_MS else 'NOT met'}")
+                    # Ours counts the tracking image (resize) in the base trigger; the issue's own
+                    # stage list names "resize" apart from it, so there it counts with selection.
+                    for label, trig, sel_ms in (
+                            ("targets", st["base_trigger"], st["selection"]),
+                            ("by the issue's split (resize with selection)", st["trigger"],
+                             st["selection"] + st["resize"])):
+                        print(f"  {label}: base trigger {trig:.2f} <= {TARGET_BASE_TRIGGER_MS:g} ms: "
+                              f"{verdict(trig, TARGET_BASE_TRIGGER_MS)}; selection beyond it {sel_ms:.2f} <= "
+                              f"{TARGET_SELECTION_MS:g} ms: {verdict(sel_ms, TARGET_SELECTION_MS)}")
     print(f"load average after: {' / '.join(f'{x:.2f}' for x in os.getloadavg())}")
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=1))
