@@ -122,6 +122,14 @@ def test_shipped_recipe_parses_and_keeps_test_images_out(recipe):
     assert used and not used & set(range(201, 251))
 
 
+def test_no_recipe_starts_from_a_shipped_model_file():
+    # models/ holds whatever the latest release is: a recipe that init_from's it starts from a
+    # different model after every release (v2's recipe once started from v2 itself this way)
+    for path in sorted((REPO / "configs").glob("*.toml")):
+        init = load_config(path)["train"].get("init_from") or ""
+        assert Path(init).parts[:1] != ("models",), f"{path.name}: init_from {init}"
+
+
 def test_model_dropout_option_sets_the_training_rate_and_rejects_what_cannot_apply():
     from mininet.train.loop import _model_options
     from mininet.models import get_model
