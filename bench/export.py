@@ -7,6 +7,8 @@ intra-op spinning setting. Models (same class count for MiniNet and ERFNet):
 - mininet fp32 shipped   export.pipeline.FP32_REWRITES (what model.onnx ships: crop folded into pads)
 - mininet fp32 +fusesep  shipped + the 3-channel separable conv fused into one dense conv
 - mininet fp32 +subpix   shipped + every ConvTranspose -> 4 phase Convs + DepthToSpace
+- mininet fp32/int8 two-logits  shipped without binary_margin_output: the two-class output layer
+                         computing both logits instead of their difference (the form shipped before)
 - mininet int8 shipped   export.pipeline.INT8_REWRITES, then the avx2 preset (U8S8, per-channel,
                          reduce_range), SELU exact (model.int8.onnx with --selu exact, or --selu auto
                          without --val)
@@ -139,12 +141,14 @@ def main(argv=None) -> int:
     def build(arch: str, net) -> None:
         raw = export_onnx(net, SIZE)
         variants = {"fp32 raw": [], "fp32 shipped": FP32_REWRITES, "fp32 +fusesep": FP32_REWRITES + ["fuse_separable"],
-                    "fp32 +subpix": FP32_REWRITES + ["convtranspose_to_subpixel"]}
+                    "fp32 +subpix": FP32_REWRITES + ["convtranspose_to_subpixel"],
+                    "fp32 two-logits": [p for p in FP32_REWRITES if p != "binary_margin_output"]}
         int8_sources = {"int8 shipped": INT8_REWRITES,
                         "int8 nosubpix": [p for p in INT8_REWRITES if not p.startswith("convtranspose_to_")],
                         "int8 d2s": [p.replace("convtranspose_to_row_phases_hidden", "convtranspose_to_subpixel_hidden")
                                      for p in INT8_REWRITES],
-                        "int8 nofusesep": [p for p in INT8_REWRITES if p != "fuse_separable"]}
+                        "int8 nofusesep": [p for p in INT8_REWRITES if p != "fuse_separable"],
+                        "int8 two-logits": [p for p in INT8_REWRITES if p != "binary_margin_output"]}
         if arch != "mininet":
             variants = {"fp32 raw": []}
             int8_sources = {"int8": []}
@@ -205,6 +209,9 @@ def main(argv=None) -> int:
             "row_phases_over_d2s_int8_p50": round(p50["mininet int8 shipped"] / p50["mininet int8 d2s"], 3),
             "row_phases_over_d2s_approx_selu_p50": round(p50["mininet int8 approx-selu"]
                                                          / p50["mininet int8 approx-selu d2s"], 3),
+            # one binary-logit output channel against both logits (a two-class model only)
+            **({f"binary_margin_over_two_logits_{prec}_{kind}": round(d[f"mininet {prec} shipped"] / d[f"mininet {prec} two-logits"], 3)
+                for prec in ("fp32", "int8") for kind, d in (("p50", p50), ("cpu", cpu))} if classes == 2 else {}),
             "fp32_over_roofline": round(p50[mn_fp32] / roofline_ms, 3),
             "best_over_roofline": round(p50[mn_best] / roofline_ms, 3),
         }
@@ -238,6 +245,10 @@ def main(argv=None) -> int:
               f"{ratios['approx_selu_int8_over_shipped_fp32_min']}, CPU time {ratios['approx_selu_int8_over_shipped_fp32_cpu']}")
         print(f"row-phase interleave / DepthToSpace: INT8 p50 {ratios['row_phases_over_d2s_int8_p50']}, "
               f"approx SELU p50 {ratios['row_phases_over_d2s_approx_selu_p50']}")
+        if classes == 2:
+            print("binary-logit output / two logits: " + ", ".join(
+                f"{prec.upper()} p50 {ratios[f'binary_margin_over_two_logits_{prec}_p50']} CPU {ratios[f'binary_margin_over_two_logits_{prec}_cpu']}"
+                for prec in ("fp32", "int8")))
         print(f"FP32/roofline {ratios['fp32_over_roofline']} (target <= 2.5); best form/roofline "
               f"{ratios['best_over_roofline']}; shipped FP32 min/roofline {ratios['fp32_over_roofline_min']}")
         if "erfnet_over_mininet_best_forms" in ratios:

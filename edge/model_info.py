@@ -4,6 +4,9 @@
 class names, input size, input contract, precision, architecture. The drone's segmenter and the
 evaluator (and so the INT8 accuracy gate) read them here, with the same rules, rather than each
 guessing from the graph.
+
+Output: one channel per class (logits, argmax), or for a two-class model one channel, the binary
+logit l1 - l0 (export's ``binary_margin_output``): class 1 where it is > 0, probability sigmoid.
 """
 
 from __future__ import annotations
@@ -34,7 +37,7 @@ class ModelInfoError(ValueError):
 class ModelInfo:
     path: str
     architecture: str
-    class_names: tuple[str, ...] | None  # None: no names in the metadata and not a 2-channel output
+    class_names: tuple[str, ...] | None  # None: no names in the metadata and not a 1- or 2-channel output
     input_size: tuple[int, int] | None  # (width, height), OpenCV's convention: metadata, else a static graph input
     static_size: tuple[int, int] | None  # the graph's own input size when it is fixed
     input_rank: int
@@ -81,10 +84,10 @@ def read_model_info(session, path: str) -> ModelInfo:
             raise ModelInfoError(f"model {path}: metadata {META_CLASS_NAMES} is not a JSON list") from None
         if not isinstance(parsed, list) or not all(isinstance(n, str) for n in parsed):
             raise ModelInfoError(f"model {path}: metadata {META_CLASS_NAMES} is not a list of names")
-        if n_out is not None and n_out != len(parsed):
+        if n_out is not None and n_out != len(parsed) and not (n_out == 1 and len(parsed) == 2):
             raise ModelInfoError(f"model {path}: {len(parsed)} class names but the output has {n_out} channels")
         names = tuple(parsed)
-    elif n_out == 2:
+    elif n_out in (1, 2):
         names = BINARY_TEXT_CLASSES
     else:
         names = None

@@ -158,8 +158,12 @@ class Segmenter:
         return self.masks_from_logits(self.run(self.prepare(frames_bgr)))
 
     def masks_from_logits(self, logits: np.ndarray) -> np.ndarray:
-        if logits.ndim != 4 or logits.shape[1] != len(self.info.class_names):
-            raise SegmenterError(f"model output shape {logits.shape} does not match {len(self.info.class_names)} classes")
+        n = len(self.info.class_names)
+        if logits.ndim != 4 or not (logits.shape[1] == n or (logits.shape[1] == 1 and n == 2)):
+            raise SegmenterError(f"model output shape {logits.shape} does not match {n} classes")
+        if logits.shape[1] == 1:
+            # Binary logit l1 - l0: class 1 where it is > 0 (argmax's tie goes to class 0 too).
+            return logits[:, 0] > 0 if self.target_index == 1 else logits[:, 0] < 0
         if logits.shape[1] == 2:
             # Binary model: comparing two channels is argmax without the reduction.
             other = 1 - self.target_index

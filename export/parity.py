@@ -4,10 +4,25 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["compare_logits", "torch_logits", "onnx_logits", "ARGMAX_AGREEMENT_MIN"]
+__all__ = ["compare_logits", "torch_logits", "onnx_logits", "as_reference_of", "labels_of", "ARGMAX_AGREEMENT_MIN"]
 
 # The issue's gate: at least 99.9 % of pixels keep their class.
 ARGMAX_AGREEMENT_MIN = 99.9
+
+
+def as_reference_of(ref: np.ndarray, got: np.ndarray) -> np.ndarray:
+    """``ref`` in ``got``'s form: a two-class output [N, 2, H, W] compared with a binary-margin
+    one [N, 1, H, W] (export.rewrites.binary_margin_output) becomes its margin l1 - l0."""
+    if ref.ndim == 4 and got.ndim == 4 and ref.shape[1] == 2 and got.shape[1] == 1:
+        return ref[:, 1:2] - ref[:, 0:1]
+    return ref
+
+
+def labels_of(logits: np.ndarray) -> np.ndarray:
+    """Class per pixel, N x H x W: argmax over channels, or margin > 0 for one binary channel."""
+    if logits.shape[1] == 1:
+        return (logits[:, 0] > 0).astype(np.int64)
+    return logits.argmax(1)
 
 
 def torch_logits(model, inputs: list[np.ndarray]) -> list[np.ndarray]:
@@ -30,17 +45,19 @@ def onnx_logits(session_or_path, inputs: list[np.ndarray]) -> list[np.ndarray]:
 
 def compare_logits(ref: list[np.ndarray], got: list[np.ndarray]) -> dict:
     """max |Δlogit|, its size relative to the logits' range, % of pixels with equal argmax, and the
-    mIoU of ``got``'s label map against ``ref``'s (classes present in either; any class count)."""
+    mIoU of ``got``'s label map against ``ref``'s (classes present in either; any class count).
+    A two-class ``ref`` against binary-margin ``got`` compares margins (``as_reference_of``)."""
     max_abs, scale, agree, total = 0.0, 0.0, 0, 0
-    n_cls = ref[0].shape[1] if ref else 0
+    n_cls = max(2, ref[0].shape[1]) if ref else 0
     inter = np.zeros(n_cls, np.int64)
     union = np.zeros(n_cls, np.int64)
     for a, b in zip(ref, got):
+        a = as_reference_of(a, b)
         if a.shape != b.shape:
             raise ValueError(f"output shapes differ: {a.shape} vs {b.shape}")
         max_abs = max(max_abs, float(np.abs(a - b).max()))
         scale = max(scale, float(np.abs(a).max()))
-        la, lb = a.argmax(1), b.argmax(1)
+        la, lb = labels_of(a), labels_of(b)
         agree += int((la == lb).sum())
         total += la.size
         for c in range(n_cls):

@@ -23,7 +23,7 @@ from export.onnx_export import (
     INPUT_NAME, ExportError, build_metadata, check_input_size, export_onnx, random_input, save_model,
     set_metadata,
 )
-from export.parity import ARGMAX_AGREEMENT_MIN, compare_logits, onnx_logits, torch_logits
+from export.parity import ARGMAX_AGREEMENT_MIN, as_reference_of, compare_logits, onnx_logits, torch_logits
 from export.rewrites import apply_rewrites
 from quantize.gated import SELU_MODES  # --selu (quantize.gated: what each mode does)
 
@@ -38,9 +38,11 @@ __all__ = ["ExportOptions", "GateFailed", "run_export", "FP32_REWRITES", "INT8_R
 # interleaved by a channels-last reshape instead of DepthToSpace (ORT runs QLinearConv NHWC), and
 # the fused first conv saves ~4 %. In mininet-relu the interleave's Relu moves back onto the phase
 # Convs, where INT8 fuses it (5 % there; nothing to move in MiniNet v1's Selu graph).
-FP32_REWRITES = ["fold_crop_into_convtranspose"]
-INT8_REWRITES = ["fold_crop_into_convtranspose", "fuse_separable", "convtranspose_to_row_phases_hidden",
-                 "relu_before_data_movement"]
+# A two-class model ships its output layer as one binary-logit channel (binary_margin_output):
+# the same decisions and probabilities for half that layer's work (INT8 512x256: 4-7 % of the time).
+FP32_REWRITES = ["fold_crop_into_convtranspose", "binary_margin_output"]
+INT8_REWRITES = ["fold_crop_into_convtranspose", "binary_margin_output", "fuse_separable",
+                 "convtranspose_to_row_phases_hidden", "relu_before_data_movement"]
 # Rewrites only reorder float sums; the bound is relative to the largest logit.
 REWRITE_TOLERANCE = 1e-4
 
@@ -120,6 +122,9 @@ def _rewrite_checked(raw: onnx.ModelProto, names: list[str], x: np.ndarray, ref:
     sites = apply_rewrites(model, names)
     onnx.checker.check_model(model, full_check=True)
     got = make_session(model.SerializeToString()).run(None, {INPUT_NAME: x})[0]
+    ref = as_reference_of(ref, got)
+    if got.shape != ref.shape:
+        raise ExportError(f"graph rewrites {names} changed the output shape {ref.shape} to {got.shape}; please report this model")
     err = float(np.abs(got - ref).max())
     rel = err / max(float(np.abs(ref).max()), 1e-12)
     if rel > REWRITE_TOLERANCE:

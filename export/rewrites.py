@@ -31,6 +31,14 @@ two Slices that keep the first 2H x 2W. Passes:
   (the zero taps); needs the static spatial size (batch may be dynamic).
 - ``fuse_separable``: depthwise + pointwise Conv -> one dense Conv for narrow inputs (the
   3-channel image: ORT's depthwise kernel on 3 channels at full resolution is slow).
+- ``binary_margin_output``: a two-class model's output layer (a Conv or ConvTranspose whose two
+  output channels are the graph output) computes one channel instead, logit(class 1) −
+  logit(class 0), with weight w[1] − w[0] and bias b[1] − b[0]. That is the binary logit: softmax
+  gives class 1 the probability sigmoid(l1 − l0), and argmax picks class 1 exactly where it is > 0
+  (ties: class 0 both ways), so every consumer that reads decisions or probabilities reads the
+  same ones (edge/model_info.py). It halves the full-resolution output layer, the slowest FP32
+  island of the INT8 graph, and the output the drone reads. Unlike the other passes it changes
+  the output's shape; the checks compare it with l1 − l0 of the reference (export/parity.py).
 - ``relu_before_data_movement``: a Relu after Reshape/Transpose/Slice (the row-phase interleave)
   moves in front of them, onto the Conv that feeds them: an element-wise op commutes with pure
   data movement, and a Relu right after a Conv is fused into it (FP32) or into QLinearConv's
@@ -45,7 +53,7 @@ import onnx
 from onnx import helper, numpy_helper
 
 __all__ = ["fold_crop_into_convtranspose", "convtranspose_to_subpixel", "fuse_separable", "subpixel_weights",
-           "row_phase_weights", "relu_before_data_movement", "REWRITES", "apply_rewrites"]
+           "row_phase_weights", "relu_before_data_movement", "binary_margin_output", "REWRITES", "apply_rewrites"]
 
 
 class _Graph:
@@ -429,6 +437,39 @@ def relu_before_data_movement(model: onnx.ModelProto) -> int:
         moved += 1
 
 
+def binary_margin_output(model: onnx.ModelProto) -> int:
+    """Two-channel output layer -> one channel, logit(1) - logit(0) (module doc); 1 or 0 sites."""
+    gr = _Graph(model)
+    if len(gr.g.output) != 1:
+        return 0
+    out = gr.g.output[0]
+    node = next((n for n in gr.g.node if out.name in n.output), None)
+    if node is None or node.op_type not in ("Conv", "ConvTranspose") or _attr(node, "group", 1) != 1:
+        return 0
+    axis = 1 if node.op_type == "ConvTranspose" else 0  # ONNX weight layout: [Cin, Cout, ...] vs [Cout, Cin, ...]
+    w = gr.value(node.input[1])
+    if w is None or w.ndim != 4 or w.shape[axis] != 2 or len(gr.consumers.get(node.input[1], [])) != 1:
+        return 0
+    b = gr.value(node.input[2]) if len(node.input) > 2 and node.input[2] else np.zeros(2, w.dtype)
+    if b is None or b.shape != (2,):
+        return 0
+    wd = np.take(w, [1], axis=axis) - np.take(w, [0], axis=axis)
+    node.input[1] = gr.add_init(f"{node.name or 'output'}_margin_weight", np.ascontiguousarray(wd, dtype=w.dtype))
+    bias = gr.add_init(f"{node.name or 'output'}_margin_bias", np.array([b[1] - b[0]], dtype=b.dtype))
+    if len(node.input) > 2:
+        node.input[2] = bias
+    else:
+        node.input.append(bias)
+    dims = out.type.tensor_type.shape.dim
+    if len(dims) > 1:
+        dims[1].ClearField("dim_param")
+        dims[1].dim_value = 1
+    for k in [k for k, vi in enumerate(gr.g.value_info) if vi.name == out.name][::-1]:
+        del gr.g.value_info[k]
+    _drop_unused_initializers(model)
+    return 1
+
+
 # Name -> pass, in the order ``apply_rewrites`` runs them.
 REWRITES = {
     "fold_crop_into_convtranspose": fold_crop_into_convtranspose,
@@ -438,6 +479,7 @@ REWRITES = {
                                                                               interleave="row_phases"),
     "fuse_separable": fuse_separable,
     "relu_before_data_movement": relu_before_data_movement,
+    "binary_margin_output": binary_margin_output,
 }
 
 

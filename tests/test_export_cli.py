@@ -127,7 +127,7 @@ def test_int8_export_writes_both_models_and_reports(work, int8_run):
 
     x = np.random.default_rng(0).random((1, 3, 64, 128), dtype=np.float32) - 0.5
     y = make_session(out / "model.int8.onnx").run(None, {"input": x})[0]
-    assert y.shape == (1, 2, 64, 128) and np.isfinite(y).all()
+    assert y.shape == (1, 1, 64, 128) and np.isfinite(y).all()  # two classes: one binary-logit channel
 
 
 @pytest.mark.slow
@@ -262,8 +262,9 @@ def test_dynamic_batch_export_runs_any_batch(work):
     y = s.run(None, {"input": x})[0]
     with torch.no_grad():
         ref = work["net"].eval()(torch.from_numpy(x)).numpy()
-    assert y.shape == (3, 2, 64, 128)
-    assert np.abs(y - ref).max() <= 1e-4 * np.abs(ref).max()
+    margin = ref[:, 1:2] - ref[:, 0:1]  # a two-class export ships the binary logit
+    assert y.shape == (3, 1, 64, 128)
+    assert np.abs(y - margin).max() <= 1e-4 * np.abs(margin).max()
     assert not (out / "model.int8.onnx").exists()
 
 

@@ -276,3 +276,57 @@ def test_relu_moves_before_the_row_phase_interleave_and_outputs_stay():
     v1 = export_onnx(MiniNet(2).eval(), (128, 64))
     apply_rewrites(v1, ["fold_crop_into_convtranspose", "convtranspose_to_row_phases_hidden"])
     assert apply_rewrites(v1, ["relu_before_data_movement"])["relu_before_data_movement"] == 0
+
+
+def _output_layer_graph(cout, op="ConvTranspose", seed=1):
+    """The output layer alone as the graph output: ConvTranspose(k3, s2, pads [0,0,1,1]) or Conv(k3)."""
+    rng = np.random.default_rng(seed)
+    cin = 4
+    shape = (cin, cout, 3, 3) if op == "ConvTranspose" else (cout, cin, 3, 3)
+    wt = rng.standard_normal(shape).astype(np.float32) * 0.3
+    b = rng.standard_normal(cout).astype(np.float32)
+    attrs = dict(kernel_shape=[3, 3], strides=[2, 2], pads=[0, 0, 1, 1]) if op == "ConvTranspose" else dict(pads=[1, 1, 1, 1])
+    g = helper.make_graph([helper.make_node(op, ["x", "W", "B"], ["logits"], name="out", **attrs)], "g",
+                          [helper.make_tensor_value_info("x", TensorProto.FLOAT, ["n", cin, 6, 8])],
+                          [helper.make_tensor_value_info("logits", TensorProto.FLOAT, ["n", cout, None, None])],
+                          [numpy_helper.from_array(wt, "W"), numpy_helper.from_array(b, "B")])
+    return helper.make_model(g, opset_imports=[helper.make_opsetid("", 18)])
+
+
+@pytest.mark.parametrize("op", ["ConvTranspose", "Conv"])
+def test_binary_margin_output_is_the_margin_of_the_two_logits(op):
+    from export.rewrites import binary_margin_output
+
+    model = _output_layer_graph(2, op)
+    x = np.random.default_rng(2).standard_normal((3, 4, 6, 8)).astype(np.float32)
+    ref = run(model, x)
+    assert binary_margin_output(model) == 1
+    onnx.checker.check_model(model, full_check=True)
+    got = run(model, x)
+    assert got.shape == (3, 1) + ref.shape[2:]
+    margin = ref[:, 1:2] - ref[:, 0:1]
+    assert np.abs(got - margin).max() <= REL_TOL * np.abs(margin).max()
+    np.testing.assert_array_equal(got[:, 0] > 0, ref.argmax(1) == 1)
+    assert {t.name for t in model.graph.initializer} == {"out_margin_weight", "out_margin_bias"}
+
+
+def test_binary_margin_output_leaves_other_outputs_alone():
+    from export.rewrites import binary_margin_output
+
+    three = _output_layer_graph(3)
+    assert binary_margin_output(three) == 0 and three.graph.output[0].type.tensor_type.shape.dim[1].dim_value == 3
+    cropped, _, _ = deconv_graph(4, 2, 4, 4)  # the output is a Relu after the crop, not the layer
+    assert binary_margin_output(cropped) == 0
+
+
+def test_compare_logits_reads_a_binary_margin_against_two_logits():
+    from export.parity import compare_logits
+
+    a = np.zeros((1, 2, 2, 2), np.float32)
+    a[0, 1] = [[1.0, -1.0], [0.5, 0.0]]  # class 1 at two pixels; the tie at (1, 1) is class 0
+    d = a[:, 1:2] - a[:, 0:1]
+    assert compare_logits([a], [d])["argmax_agreement_pct"] == 100.0
+    flipped = d.copy()
+    flipped[0, 0, 1, 1] = 0.25  # the tie becomes class 1
+    r = compare_logits([a], [flipped])
+    assert r["argmax_agreement_pct"] == 75.0 and r["max_abs_logit_diff"] == 0.25

@@ -140,3 +140,31 @@ def test_batch_parallel_matches_one_call_and_uses_one_ort_thread_per_worker(tmp_
         np.testing.assert_allclose(par.run(batch), ref.run(batch), rtol=1e-5, atol=1e-5)
     par.close()
     assert par.run(par.prepare(frames[:3])).shape == (3, 2, 64, 128)  # the pool restarts on demand
+
+
+def test_binary_margin_output_gives_the_same_masks_for_either_class(tmp_path):
+    onnx = pytest.importorskip("onnx")
+    from export.rewrites import binary_margin_output
+
+    two = make_red_text_model(tmp_path / "two.onnx")
+    m = onnx.load(str(two))
+    assert binary_margin_output(m) == 1
+    one = tmp_path / "one.onnx"
+    onnx.save(m, str(one))
+    # grey 128 gives text logit -0.0 against the background's 0.5; 0.5 red gives a near tie
+    frames = [red_square_frame(128, 64, (10, 5, 60, 40)), red_square_frame(128, 64, None, bg=128),
+              np.random.default_rng(3).integers(0, 256, (64, 128, 3), dtype=np.uint8)]
+    for target in ("text", "background"):
+        a, b = Segmenter(two, intra_op_threads=1, target_class=target), Segmenter(one, intra_op_threads=1, target_class=target)
+        assert b.info.class_names == ("background", "text")
+        assert b.run(b.prepare(frames)).shape == (3, 1, 64, 128)
+        ma, mb = a.masks(frames), b.masks(frames)
+        assert ma.any() and not ma.all()
+        np.testing.assert_array_equal(ma, mb)
+    m3 = onnx.load(str(one))
+    for p in m3.metadata_props:
+        if p.key == META_CLASS_NAMES:
+            p.value = json.dumps(["a", "b", "text"])
+    onnx.save(m3, str(tmp_path / "three.onnx"))
+    with pytest.raises(SegmenterError, match="3 class names but the output has 1"):
+        Segmenter(tmp_path / "three.onnx")
