@@ -11,7 +11,11 @@ onnxruntime 1.4.4, the [eval] extra), all fed the same input size:
 - the ratios: peer p50 / MiniNet p50 (how many times faster MiniNet is), MiniNet - peer IoU.
 
     python bench/peers.py --fp32 build/export/model.onnx --int8 build/export/model.int8.onnx \
-        [--data ../shared/data] [--input-size 512x256] [--rounds 8] [--json out.json]
+        [--data ../shared/data] [--input-size 512x256] [--rounds 8] [--json out.json] \
+        [--also LABEL=PATH ...]
+
+``--also`` times more ONNX models in the same interleaved rounds (latency only), e.g. the previous
+release's INT8 beside a new export, so a change is measured against the peer in one run.
 
 The host line says what the figures hold for (CPU model, ISA tier, VNNI or not).
 """
@@ -50,8 +54,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--per-round", type=int, default=5, help="runs per model per round (default 5)")
     ap.add_argument("--threads", type=int, default=2, help="intra-op threads (default 2)")
     ap.add_argument("--json", type=Path, help="also write the results here")
+    ap.add_argument("--also", action="append", default=[], metavar="LABEL=PATH",
+                    help="another ONNX model timed in the same rounds, latency only (repeatable)")
     args = ap.parse_args(argv)
-    for p in (args.fp32, args.int8):
+    also: dict[str, Path] = {}
+    for spec in args.also:
+        label, sep, path = spec.partition("=")
+        if not sep or not label.strip() or not path:
+            print(f"peers: error: --also wants LABEL=PATH, got {spec!r}", file=sys.stderr)
+            return 2
+        also[label.strip()] = Path(path)
+    for p in (args.fp32, args.int8, *also.values()):
         if not p.is_file():
             print(f"peers: error: model not found: {p}", file=sys.stderr)
             return 2
@@ -89,7 +102,7 @@ def main(argv: list[str] | None = None) -> int:
 
     x = np.random.default_rng(0).random((1, 3, size[1], size[0]), np.float32) - 0.5
     lat = measure_side_by_side({"mininet fp32": args.fp32, "mininet int8": args.int8,
-                                "ppocr-det fp32": peer_model_path("det")}, x, rounds=args.rounds,
+                                "ppocr-det fp32": peer_model_path("det"), **also}, x, rounds=args.rounds,
                                per_round=args.per_round, threads=args.threads, spinning=False)
     out["latency"] = lat
     peer_p50 = lat["ppocr-det fp32"]["p50_ms"]
@@ -98,6 +111,9 @@ def main(argv: list[str] | None = None) -> int:
         "peer_p50_over_fp32_p50": round(peer_p50 / lat["mininet fp32"]["p50_ms"], 3),
         "peer_cpu_over_int8_cpu": round(lat["ppocr-det fp32"]["cpu_ms_per_run"] / lat["mininet int8"]["cpu_ms_per_run"], 3),
         "int8_p50_over_fp32_p50": round(lat["mininet int8"]["p50_ms"] / lat["mininet fp32"]["p50_ms"], 3),
+        **{f"peer_p50_over_{label}_p50": round(peer_p50 / lat[label]["p50_ms"], 3) for label in also},
+        **{f"peer_cpu_over_{label}_cpu": round(lat["ppocr-det fp32"]["cpu_ms_per_run"] / lat[label]["cpu_ms_per_run"], 3)
+           for label in also},
     }
     out["load_average_1min"] = round(os.getloadavg()[0], 2)
 
@@ -108,6 +124,10 @@ def main(argv: list[str] | None = None) -> int:
                  for a in accuracy.values()]
         lv = lat[label]
         print(f"{label:16s} " + " ".join(f"{c:>22s}" for c in cells)
+              + f" {lv['p50_ms']:8.2f} {lv['min_ms']:8.2f} {lv['cpu_ms_per_run']:8.2f}")
+    for label in also:
+        lv = lat[label]
+        print(f"{label:16s} " + " ".join(f"{'(latency only)':>22s}" for _ in accuracy)
               + f" {lv['p50_ms']:8.2f} {lv['min_ms']:8.2f} {lv['cpu_ms_per_run']:8.2f}")
     print()
     for k, v in out["ratios"].items():

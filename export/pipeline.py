@@ -39,7 +39,9 @@ __all__ = ["ExportOptions", "GateFailed", "run_export", "FP32_REWRITES", "INT8_R
 # the fused first conv saves ~4 %. In mininet-relu the interleave's Relu moves back onto the phase
 # Convs, where INT8 fuses it (5 % there; nothing to move in MiniNet v1's Selu graph).
 # A two-class model ships its output layer as one binary-logit channel (binary_margin_output):
-# the same decisions and probabilities for half that layer's work (INT8 512x256: 4-7 % of the time).
+# the same decisions and probabilities for half that layer's work. bench/export.py: FP32 0.95-0.96x
+# the p50; the gated text release's INT8 (first conv FP32) 0.93-0.95x (bench/peers.py --also); an
+# all-INT8 graph about even (p50 1.015, CPU 0.98).
 FP32_REWRITES = ["fold_crop_into_convtranspose", "binary_margin_output"]
 INT8_REWRITES = ["fold_crop_into_convtranspose", "binary_margin_output", "fuse_separable",
                  "convtranspose_to_row_phases_hidden", "relu_before_data_movement"]
