@@ -141,14 +141,15 @@ def main(argv=None) -> int:
     def build(arch: str, net) -> None:
         raw = export_onnx(net, SIZE)
         variants = {"fp32 raw": [], "fp32 shipped": FP32_REWRITES, "fp32 +fusesep": FP32_REWRITES + ["fuse_separable"],
-                    "fp32 +subpix": FP32_REWRITES + ["convtranspose_to_subpixel"],
-                    "fp32 two-logits": [p for p in FP32_REWRITES if p != "binary_margin_output"]}
+                    "fp32 +subpix": FP32_REWRITES + ["convtranspose_to_subpixel"]}
         int8_sources = {"int8 shipped": INT8_REWRITES,
                         "int8 nosubpix": [p for p in INT8_REWRITES if not p.startswith("convtranspose_to_")],
                         "int8 d2s": [p.replace("convtranspose_to_row_phases_hidden", "convtranspose_to_subpixel_hidden")
                                      for p in INT8_REWRITES],
-                        "int8 nofusesep": [p for p in INT8_REWRITES if p != "fuse_separable"],
-                        "int8 two-logits": [p for p in INT8_REWRITES if p != "binary_margin_output"]}
+                        "int8 nofusesep": [p for p in INT8_REWRITES if p != "fuse_separable"]}
+        if classes == 2:  # binary_margin_output changes only a two-class output layer
+            variants["fp32 two-logits"] = [p for p in FP32_REWRITES if p != "binary_margin_output"]
+            int8_sources["int8 two-logits"] = [p for p in INT8_REWRITES if p != "binary_margin_output"]
         if arch != "mininet":
             variants = {"fp32 raw": []}
             int8_sources = {"int8": []}

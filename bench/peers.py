@@ -119,15 +119,11 @@ def main(argv: list[str] | None = None) -> int:
 
     print(f"\n{'model':16s} " + " ".join(f"{s + ' IoU (P/R)':>22s}" for s in accuracy)
           + f" {'p50 ms':>8s} {'min ms':>8s} {'CPU ms':>8s}")
-    for label in models:
+    for label in [*models, *also]:
         cells = [f"{a[label]['iou']:6.1f} ({a[label]['precision']:4.1f}/{a[label]['recall']:4.1f})"
-                 for a in accuracy.values()]
+                 if label in a else "(latency only)" for a in accuracy.values()]
         lv = lat[label]
         print(f"{label:16s} " + " ".join(f"{c:>22s}" for c in cells)
-              + f" {lv['p50_ms']:8.2f} {lv['min_ms']:8.2f} {lv['cpu_ms_per_run']:8.2f}")
-    for label in also:
-        lv = lat[label]
-        print(f"{label:16s} " + " ".join(f"{'(latency only)':>22s}" for _ in accuracy)
               + f" {lv['p50_ms']:8.2f} {lv['min_ms']:8.2f} {lv['cpu_ms_per_run']:8.2f}")
     print()
     for k, v in out["ratios"].items():

@@ -14,6 +14,8 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 
+import numpy as np
+
 from edge.contract import (
     META_ARCHITECTURE,
     META_CLASS_NAMES,
@@ -23,10 +25,18 @@ from edge.contract import (
     InputContract,
 )
 
-__all__ = ["ModelInfo", "ModelInfoError", "read_model_info", "BINARY_TEXT_CLASSES"]
+__all__ = ["ModelInfo", "ModelInfoError", "read_model_info", "labels_from_logits", "BINARY_TEXT_CLASSES"]
 
 # The paper's binary text model, when it was exported without class names.
 BINARY_TEXT_CLASSES = ("background", "text")
+
+
+def labels_from_logits(logits: np.ndarray) -> np.ndarray:
+    """Class per pixel, N x H x W, of a float N x C x H x W output: argmax over the classes, or for
+    one channel (a two-class model's binary logit) class 1 where it is > 0."""
+    if logits.shape[1] == 1:
+        return (logits[:, 0] > 0).astype(np.int64)
+    return logits.argmax(1)
 
 
 class ModelInfoError(ValueError):

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["compare_logits", "torch_logits", "onnx_logits", "as_reference_of", "labels_of", "ARGMAX_AGREEMENT_MIN"]
+from edge.model_info import labels_from_logits
+
+__all__ = ["compare_logits", "torch_logits", "onnx_logits", "as_reference_of", "ARGMAX_AGREEMENT_MIN"]
 
 # The issue's gate: at least 99.9 % of pixels keep their class.
 ARGMAX_AGREEMENT_MIN = 99.9
@@ -16,13 +18,6 @@ def as_reference_of(ref: np.ndarray, got: np.ndarray) -> np.ndarray:
     if ref.ndim == 4 and got.ndim == 4 and ref.shape[1] == 2 and got.shape[1] == 1:
         return ref[:, 1:2] - ref[:, 0:1]
     return ref
-
-
-def labels_of(logits: np.ndarray) -> np.ndarray:
-    """Class per pixel, N x H x W: argmax over channels, or margin > 0 for one binary channel."""
-    if logits.shape[1] == 1:
-        return (logits[:, 0] > 0).astype(np.int64)
-    return logits.argmax(1)
 
 
 def torch_logits(model, inputs: list[np.ndarray]) -> list[np.ndarray]:
@@ -57,7 +52,7 @@ def compare_logits(ref: list[np.ndarray], got: list[np.ndarray]) -> dict:
             raise ValueError(f"output shapes differ: {a.shape} vs {b.shape}")
         max_abs = max(max_abs, float(np.abs(a - b).max()))
         scale = max(scale, float(np.abs(a).max()))
-        la, lb = labels_of(a), labels_of(b)
+        la, lb = labels_from_logits(a), labels_from_logits(b)
         agree += int((la == lb).sum())
         total += la.size
         for c in range(n_cls):

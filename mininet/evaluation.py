@@ -16,6 +16,7 @@ import numpy as np
 
 from edge.contract import INPUT_CONTRACT, META_ARCHITECTURE, META_PRECISION, SIZE_MULTIPLE, preprocess
 from edge.evaluation.bootstrap import paired_iou_difference
+from edge.model_info import labels_from_logits
 from mininet.data.icdar2015 import IGNORE_INDEX, IcdarFolder
 
 __all__ = [
@@ -161,11 +162,10 @@ class OnnxPredictor(Predictor):
         x = preprocess(image, self.input_size, self.contract)
         out = self.session.run(None, {self.input_name: x})[0]
         out = np.asarray(out)
-        if out.ndim == 4 and out.shape[1] > 1:      # logits or probabilities, NCHW
-            return out[0].argmax(0).astype(np.uint8)
-        if out.ndim == 4:                           # one channel: a text logit, or labels
-            o = out[0, 0]
-            return (o > 0).astype(np.uint8) if np.issubdtype(o.dtype, np.floating) else o.astype(np.uint8)
+        if out.ndim == 4 and (out.shape[1] > 1 or np.issubdtype(out.dtype, np.floating)):
+            return labels_from_logits(out)[0].astype(np.uint8)  # logits, or one binary logit, NCHW
+        if out.ndim == 4:                           # one channel of labels
+            return out[0, 0].astype(np.uint8)
         if out.ndim == 3:                           # labels, N x H x W
             return out[0].astype(np.uint8)
         raise ValueError(f"unexpected ONNX output shape {out.shape}")
