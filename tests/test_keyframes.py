@@ -21,6 +21,7 @@ from edge.keyframes import (
     quality_raw,
     semantic_scores,
 )
+import edge.keyframes.selector as selector_module
 from edge.keyframes.selector import LIGHT_CHANGE
 from edge.pose import Pose, quat_from_euler
 from helpers import make_red_text_model, pan, texture
@@ -398,3 +399,36 @@ def test_a_light_switched_on_is_new_content_but_a_passing_bright_frame_is_not(li
         assert kf.frame not in (20, 21)  # a frame under the steady light
     paper = KeyframeSelector(SelectorConfig(mode="quality", new_content_only=False), trigger=Scripted([0, 20]))
     assert ([k for i, f in enumerate(frames) for k in paper.push(f, i / 25.0)] + paper.finish())[1].frame < 20
+
+
+def test_a_frame_caught_while_the_light_changes_does_not_compete(monkeypatch):
+    """The shared text video's lightbox going off: lit until frame 19, one frame half-way (20),
+    dark from 21, where the V-SLAM keyframes. The half-way frame is the sharpest and the best
+    exposed of the window, yet it shows neither light (that frame of the video reads "B L AC K"):
+    it must not be the keyframe. With the test off (an infinite threshold) it is."""
+    coarse = cv2.resize(np.random.default_rng(3).integers(0, 256, (10, 56), dtype=np.uint8), (900, 160),
+                        interpolation=cv2.INTER_CUBIC)
+    tex = cv2.cvtColor(cv2.addWeighted(coarse, 0.7, texture(3)[:, :, 0], 0.3, 0), cv2.COLOR_GRAY2BGR)
+    frames = []
+    for i in range(40):
+        f = pan(tex, i, speed=1)
+        if i < 20:
+            f = cv2.convertScaleAbs(f, alpha=1.0, beta=60)
+        elif i == 20:
+            f = cv2.convertScaleAbs(f, alpha=0.85)
+        else:
+            f = cv2.GaussianBlur(cv2.convertScaleAbs(f, alpha=0.55), (0, 0), 1.2)
+        frames.append(f)
+    light = [cv2.mean(cv2.cvtColor(f, cv2.COLOR_BGR2GRAY))[0] for f in frames]
+    assert light[19] - light[20] > 4 * selector_module.TRANSIENT_LIGHT
+    assert light[20] - light[21] > 4 * selector_module.TRANSIENT_LIGHT
+
+    def keyframe_for_the_dark():
+        sel = KeyframeSelector(SelectorConfig(mode="quality"), trigger=Scripted([0, 21]))
+        out = [k for i, f in enumerate(frames) for k in sel.push(f, i / 25.0)] + sel.finish()
+        assert out[1].base_frame == 21 and out[1].window[0] <= 20 <= out[1].window[1]
+        return out[1].frame
+
+    assert 21 <= keyframe_for_the_dark() <= 24
+    monkeypatch.setattr(selector_module, "TRANSIENT_LIGHT", float("inf"))
+    assert keyframe_for_the_dark() == 20

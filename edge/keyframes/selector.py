@@ -93,6 +93,11 @@ def halvings(img: np.ndarray, min_width: int) -> list[np.ndarray]:
 # as new light on the view for the new-content test (a lamp, a door, the sun out; the shared text
 # video's lightbox goes from 118 to 165 and back).
 LIGHT_CHANGE = 16.0
+# A frame whose mean grey level lies between its neighbours', more than this from each, was taken
+# while the light changed (a lamp dimming mid-exposure): the shared text video's frame 675,
+# 164 -> 127 -> 118 as its lightbox goes off, reads "B L AC K" where the frames either side
+# read "BLACK". Ordinary frame-to-frame noise there is under 1 level.
+TRANSIENT_LIGHT = 4.0
 
 
 def layout(gray112: np.ndarray) -> np.ndarray:
@@ -442,10 +447,23 @@ class KeyframeSelector:
         grey level as to the last selected one's: the old light is the old view. A passing
         exposure fault (a dark or blown-out base frame the next frames recover from) keeps the
         earlier frames in, so the quality score can replace the faulty frame.
+
+        A frame caught mid-change of the light (its mean grey between its neighbours', more than
+        ``TRANSIENT_LIGHT`` from each) shows neither light: it does not compete either, unless it
+        is the base.
         """
         b = next((e for e in cands if e.index == base), None)
         if self._seen is None or b is None or b.layout is None:
             return cands
+        light = {e.index: e.lightness for e in self._buffer}
+
+        def transient(e: _Entry) -> bool:
+            before, after = light.get(e.index - 1), light.get(e.index + 1)
+            if before is None or after is None:
+                return False
+            # Between the two, with a step on each side: a ramp. A frame darker or brighter than
+            # both (a flash, or new content in one frame) is for the quality score to judge.
+            return min(before, after) + TRANSIENT_LIGHT < e.lightness < max(before, after) - TRANSIENT_LIGHT
         (ref, ref_light), last = self._seen, cands[-1]
         lasting = (abs(b.lightness - ref_light) > LIGHT_CHANGE
                    and abs(last.lightness - b.lightness) <= abs(last.lightness - ref_light))
@@ -453,7 +471,7 @@ class KeyframeSelector:
         def admissible(e: _Entry) -> bool:
             if e.index == base or e.layout is None:
                 return True
-            if float(np.abs(e.layout - b.layout).sum()) > float(np.abs(e.layout - ref).sum()):
+            if transient(e) or float(np.abs(e.layout - b.layout).sum()) > float(np.abs(e.layout - ref).sum()):
                 return False
             return not (lasting and e.index < base
                         and abs(e.lightness - b.lightness) > abs(e.lightness - ref_light))
