@@ -93,10 +93,11 @@ def halvings(img: np.ndarray, min_width: int) -> list[np.ndarray]:
 # as new light on the view for the new-content test (a lamp, a door, the sun out; the shared text
 # video's lightbox goes from 118 to 165 and back).
 LIGHT_CHANGE = 16.0
-# A frame whose mean grey level lies between its neighbours', more than this from each, was taken
-# while the light changed (a lamp dimming mid-exposure): the shared text video's frame 675,
-# 164 -> 127 -> 118 as its lightbox goes off, reads "B L AC K" where the frames either side
-# read "BLACK". Ordinary frame-to-frame noise there is under 1 level.
+# A frame across which the light changed by more than LIGHT_CHANGE (its two neighbours' mean grey
+# levels that far apart) and whose own level lies between theirs, more than this from each, was
+# exposed while the light changed: the shared text video's frame 675, 164 -> 127 -> 118 as its
+# lightbox goes off, reads "B L AC K" where the frames either side read "BLACK". A pan or a slow
+# exposure swing moves the mean by a few levels a frame, not by LIGHT_CHANGE in two.
 TRANSIENT_LIGHT = 4.0
 
 
@@ -448,9 +449,9 @@ class KeyframeSelector:
         exposure fault (a dark or blown-out base frame the next frames recover from) keeps the
         earlier frames in, so the quality score can replace the faulty frame.
 
-        A frame caught mid-change of the light (its mean grey between its neighbours', more than
-        ``TRANSIENT_LIGHT`` from each) shows neither light: it does not compete either, unless it
-        is the base.
+        A frame caught mid-change of the light (its neighbours' mean grey more than
+        ``LIGHT_CHANGE`` apart, its own between them and more than ``TRANSIENT_LIGHT`` from each)
+        shows neither light: it does not compete either, unless it is the base.
         """
         b = next((e for e in cands if e.index == base), None)
         if self._seen is None or b is None or b.layout is None:
@@ -461,9 +462,10 @@ class KeyframeSelector:
             before, after = light.get(e.index - 1), light.get(e.index + 1)
             if before is None or after is None:
                 return False
-            # Between the two, with a step on each side: a ramp. A frame darker or brighter than
-            # both (a flash, or new content in one frame) is for the quality score to judge.
-            return min(before, after) + TRANSIENT_LIGHT < e.lightness < max(before, after) - TRANSIENT_LIGHT
+            # Between the two, with a step on each side. A frame darker or brighter than both (a
+            # flash, or new content in one frame) is for the quality score to judge.
+            lo, hi = min(before, after), max(before, after)
+            return hi - lo > LIGHT_CHANGE and lo + TRANSIENT_LIGHT < e.lightness < hi - TRANSIENT_LIGHT
         (ref, ref_light), last = self._seen, cands[-1]
         lasting = (abs(b.lightness - ref_light) > LIGHT_CHANGE
                    and abs(last.lightness - b.lightness) <= abs(last.lightness - ref_light))
