@@ -434,20 +434,29 @@ def test_a_frame_caught_while_the_light_changes_does_not_compete(monkeypatch):
     assert keyframe_for_the_dark() == 20
 
 
-def test_a_gradual_change_of_light_still_competes():
-    """A pan or a slow exposure swing moves the mean grey a few levels a frame (here 6): every
-    frame lies between its neighbours, but no light was switched across it, so the sharp frame
-    of the window (23, after the base keyframe 21) must still win."""
+@pytest.mark.parametrize("case", ["ramp", "between_faults"])
+def test_a_frame_between_other_lights_still_competes(case):
+    """Frames the transient test must leave in, each the sharp frame of the window (22, after the
+    base keyframe 21): on a pan or a slow exposure swing (``ramp``, 6 levels a frame) every frame
+    lies between its neighbours but no light was switched across it; a well-exposed frame between
+    an over- and an under-exposed one (``between_faults``) has no steady light on either side."""
     coarse = cv2.resize(np.random.default_rng(3).integers(0, 256, (10, 56), dtype=np.uint8), (900, 160),
                         interpolation=cv2.INTER_CUBIC)
     tex = cv2.cvtColor(cv2.addWeighted(coarse, 0.7, texture(3)[:, :, 0], 0.3, 0), cv2.COLOR_GRAY2BGR)
     frames = []
     for i in range(40):
-        f = cv2.convertScaleAbs(pan(tex, i, speed=1), alpha=0.5, beta=6 * min(max(i - 10, 0), 20))
-        frames.append(f if i == 23 else cv2.GaussianBlur(f, (0, 0), 1.5))
+        if case == "ramp":
+            f = cv2.convertScaleAbs(pan(tex, i, speed=1), alpha=0.5, beta=6 * min(max(i - 10, 0), 20))
+        else:
+            f = cv2.convertScaleAbs(pan(tex, i, speed=1), alpha={21: 1.8, 23: 0.45}.get(i, 1.0))
+        frames.append(f if i == 22 else cv2.GaussianBlur(f, (0, 0), 1.5))
     light = [cv2.mean(cv2.cvtColor(f, cv2.COLOR_BGR2GRAY))[0] for f in frames]
-    step = light[24] - light[22]
-    assert 2 * selector_module.TRANSIENT_LIGHT < step < selector_module.LIGHT_CHANGE
+    lo, hi = sorted((light[21], light[23]))
+    assert lo + selector_module.TRANSIENT_LIGHT < light[22] < hi - selector_module.TRANSIENT_LIGHT
+    if case == "ramp":
+        assert hi - lo < selector_module.LIGHT_CHANGE
+    else:
+        assert hi - lo > 4 * selector_module.LIGHT_CHANGE
     sel = KeyframeSelector(SelectorConfig(mode="quality"), trigger=Scripted([0, 21]))
     out = [k for i, f in enumerate(frames) for k in sel.push(f, i / 25.0)] + sel.finish()
-    assert out[1].base_frame == 21 and out[1].frame == 23
+    assert out[1].base_frame == 21 and out[1].frame == 22

@@ -93,11 +93,12 @@ def halvings(img: np.ndarray, min_width: int) -> list[np.ndarray]:
 # as new light on the view for the new-content test (a lamp, a door, the sun out; the shared text
 # video's lightbox goes from 118 to 165 and back).
 LIGHT_CHANGE = 16.0
-# A frame across which the light changed by more than LIGHT_CHANGE (its two neighbours' mean grey
-# levels that far apart) and whose own level lies between theirs, more than this from each, was
-# exposed while the light changed: the shared text video's frame 675, 164 -> 127 -> 118 as its
-# lightbox goes off, reads "B L AC K" where the frames either side read "BLACK". A pan or a slow
-# exposure swing moves the mean by a few levels a frame, not by LIGHT_CHANGE in two.
+# A frame between two steady lights more than LIGHT_CHANGE apart (the two frames before it within
+# this many grey levels of each other, the two after it too), its own mean grey between them and
+# more than this from each, was exposed while the light switched: the shared text video's frame
+# 675, 164 -> 127 -> 118 as its lightbox goes off, reads "B L AC K" where the frames either side
+# read "BLACK". A pan or a slow exposure swing moves the mean by a few levels a frame, not by
+# LIGHT_CHANGE in two; a frame between two exposure faults has no steady light on either side.
 TRANSIENT_LIGHT = 4.0
 
 
@@ -449,9 +450,10 @@ class KeyframeSelector:
         exposure fault (a dark or blown-out base frame the next frames recover from) keeps the
         earlier frames in, so the quality score can replace the faulty frame.
 
-        A frame caught mid-change of the light (its neighbours' mean grey more than
-        ``LIGHT_CHANGE`` apart, its own between them and more than ``TRANSIENT_LIGHT`` from each)
-        shows neither light: it does not compete either, unless it is the base.
+        A frame caught while the light switched (a steady light before it and another after it,
+        more than ``LIGHT_CHANGE`` apart, its own mean grey between them and more than
+        ``TRANSIENT_LIGHT`` from each) shows neither light: it does not compete either, unless it
+        is the base.
         """
         b = next((e for e in cands if e.index == base), None)
         if self._seen is None or b is None or b.layout is None:
@@ -459,12 +461,15 @@ class KeyframeSelector:
         light = {e.index: e.lightness for e in self._buffer}
 
         def transient(e: _Entry) -> bool:
-            before, after = light.get(e.index - 1), light.get(e.index + 1)
-            if before is None or after is None:
+            near = [light.get(e.index + k) for k in (-2, -1, 1, 2)]
+            if None in near:
                 return False
+            b2, b1, a1, a2 = near
+            if abs(b2 - b1) > TRANSIENT_LIGHT or abs(a1 - a2) > TRANSIENT_LIGHT:
+                return False  # no steady light on one side
             # Between the two, with a step on each side. A frame darker or brighter than both (a
             # flash, or new content in one frame) is for the quality score to judge.
-            lo, hi = min(before, after), max(before, after)
+            lo, hi = min(b1, a1), max(b1, a1)
             return hi - lo > LIGHT_CHANGE and lo + TRANSIENT_LIGHT < e.lightness < hi - TRANSIENT_LIGHT
         (ref, ref_light), last = self._seen, cands[-1]
         lasting = (abs(b.lightness - ref_light) > LIGHT_CHANGE
