@@ -339,6 +339,14 @@ def test_keyframes_carry_the_cameras_frame_index_apart_from_the_selectors_count(
     assert out[-1].to_dict()["source_frame"] == 3 * out[-1].frame
 
 
+def coarse_texture() -> np.ndarray:
+    """A 900x160 BGR texture with coarse structure (what the 28x28 layout sees) under fine detail
+    (what the blur score sees), for pans whose frames all show one view."""
+    coarse = cv2.resize(np.random.default_rng(3).integers(0, 256, (10, 56), dtype=np.uint8), (900, 160),
+                        interpolation=cv2.INTER_CUBIC)
+    return cv2.cvtColor(cv2.addWeighted(coarse, 0.7, texture(3)[:, :, 0], 0.3, 0), cv2.COLOR_GRAY2BGR)
+
+
 @pytest.mark.parametrize("new_content_only", [True, False])
 def test_a_cut_is_not_answered_with_a_frame_from_before_it(new_content_only):
     # Scene A (sharp) until frame 19, a cut to scene B (softer) at 20, where the V-SLAM
@@ -360,9 +368,7 @@ def test_a_cut_is_not_answered_with_a_frame_from_before_it(new_content_only):
 def test_new_content_test_ignores_exposure_and_blur():
     # A slow pan; the base keyframe (24) came out dark and blurred. The earlier, well-exposed frames
     # of the same view must still compete (and win on quality): layout, not quality, decides.
-    coarse = cv2.resize(np.random.default_rng(3).integers(0, 256, (10, 56), dtype=np.uint8), (900, 160),
-                        interpolation=cv2.INTER_CUBIC)
-    tex = cv2.cvtColor(cv2.addWeighted(coarse, 0.7, texture(3)[:, :, 0], 0.3, 0), cv2.COLOR_GRAY2BGR)
+    tex = coarse_texture()
     frames = [pan(tex, i, speed=2) for i in range(40)]
     frames[24] = cv2.GaussianBlur(cv2.convertScaleAbs(frames[24], alpha=0.4), (0, 0), 2)
     records = []
@@ -382,9 +388,7 @@ def test_a_light_switched_on_is_new_content_but_a_passing_bright_frame_is_not(li
     when the view returns to the old light within the window (bright only 20-21: a passing
     exposure change, as far as the window can tell), the old-light frames win again."""
     # A slow pan over coarse structure, so the frames before 20 show the base keyframe's view.
-    coarse = cv2.resize(np.random.default_rng(3).integers(0, 256, (10, 56), dtype=np.uint8), (900, 160),
-                        interpolation=cv2.INTER_CUBIC)
-    tex = cv2.cvtColor(cv2.addWeighted(coarse, 0.7, texture(3)[:, :, 0], 0.3, 0), cv2.COLOR_GRAY2BGR)
+    tex = coarse_texture()
     frames = [pan(tex, i, speed=2) for i in range(40)]
     for i in range(20, lit_after):
         frames[i] = cv2.GaussianBlur(cv2.convertScaleAbs(frames[i], alpha=1.0, beta=45), (0, 0), 1.0)
@@ -406,9 +410,7 @@ def test_a_frame_caught_while_the_light_changes_does_not_compete(monkeypatch):
     dark from 21, where the V-SLAM keyframes. The half-way frame is the sharpest and the best
     exposed of the window, yet it shows neither light (that frame of the video reads "B L AC K"):
     it must not be the keyframe. With the test off (an infinite threshold) it is."""
-    coarse = cv2.resize(np.random.default_rng(3).integers(0, 256, (10, 56), dtype=np.uint8), (900, 160),
-                        interpolation=cv2.INTER_CUBIC)
-    tex = cv2.cvtColor(cv2.addWeighted(coarse, 0.7, texture(3)[:, :, 0], 0.3, 0), cv2.COLOR_GRAY2BGR)
+    tex = coarse_texture()
     frames = []
     for i in range(40):
         f = pan(tex, i, speed=1)
@@ -440,9 +442,7 @@ def test_a_frame_between_other_lights_still_competes(case):
     base keyframe 21): on a pan or a slow exposure swing (``ramp``, 6 levels a frame) every frame
     lies between its neighbours but no light was switched across it; a well-exposed frame between
     an over- and an under-exposed one (``between_faults``) has no steady light on either side."""
-    coarse = cv2.resize(np.random.default_rng(3).integers(0, 256, (10, 56), dtype=np.uint8), (900, 160),
-                        interpolation=cv2.INTER_CUBIC)
-    tex = cv2.cvtColor(cv2.addWeighted(coarse, 0.7, texture(3)[:, :, 0], 0.3, 0), cv2.COLOR_GRAY2BGR)
+    tex = coarse_texture()
     frames = []
     for i in range(40):
         if case == "ramp":

@@ -453,7 +453,8 @@ class KeyframeSelector:
         A frame caught while the light switched (a steady light before it and another after it,
         more than ``LIGHT_CHANGE`` apart, its own mean grey between them and more than
         ``TRANSIENT_LIGHT`` from each) shows neither light: it does not compete either, unless it
-        is the base.
+        is the base. A frame without two held frames on each side (the window's last two, when
+        the stream has not gone past them) is not judged by it.
         """
         b = next((e for e in cands if e.index == base), None)
         if self._seen is None or b is None or b.layout is None:
