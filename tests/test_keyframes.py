@@ -21,8 +21,8 @@ from edge.keyframes import (
     quality_raw,
     semantic_scores,
 )
-import edge.keyframes.selector as selector_module
-from edge.keyframes.selector import LIGHT_CHANGE
+import edge.keyframes.new_content as new_content
+from edge.keyframes.new_content import LIGHT_CHANGE
 from edge.pose import Pose, quat_from_euler
 from helpers import make_red_text_model, pan, texture
 
@@ -422,8 +422,8 @@ def test_a_frame_caught_while_the_light_changes_does_not_compete(monkeypatch):
             f = cv2.GaussianBlur(cv2.convertScaleAbs(f, alpha=0.55), (0, 0), 1.2)
         frames.append(f)
     light = [cv2.mean(cv2.cvtColor(f, cv2.COLOR_BGR2GRAY))[0] for f in frames]
-    assert light[19] - light[20] > 4 * selector_module.TRANSIENT_LIGHT
-    assert light[20] - light[21] > 4 * selector_module.TRANSIENT_LIGHT
+    assert light[19] - light[20] > 4 * new_content.TRANSIENT_LIGHT
+    assert light[20] - light[21] > 4 * new_content.TRANSIENT_LIGHT
 
     def keyframe_for_the_dark():
         sel = KeyframeSelector(SelectorConfig(mode="quality"), trigger=Scripted([0, 21]))
@@ -432,7 +432,7 @@ def test_a_frame_caught_while_the_light_changes_does_not_compete(monkeypatch):
         return out[1].frame
 
     assert 21 <= keyframe_for_the_dark() <= 24
-    monkeypatch.setattr(selector_module, "TRANSIENT_LIGHT", float("inf"))
+    monkeypatch.setattr(new_content, "TRANSIENT_LIGHT", float("inf"))
     assert keyframe_for_the_dark() == 20
 
 
@@ -452,11 +452,11 @@ def test_a_frame_between_other_lights_still_competes(case):
         frames.append(f if i == 22 else cv2.GaussianBlur(f, (0, 0), 1.5))
     light = [cv2.mean(cv2.cvtColor(f, cv2.COLOR_BGR2GRAY))[0] for f in frames]
     lo, hi = sorted((light[21], light[23]))
-    assert lo + selector_module.TRANSIENT_LIGHT < light[22] < hi - selector_module.TRANSIENT_LIGHT
+    assert lo + new_content.TRANSIENT_LIGHT < light[22] < hi - new_content.TRANSIENT_LIGHT
     if case == "ramp":
-        assert hi - lo < selector_module.LIGHT_CHANGE
+        assert hi - lo < new_content.LIGHT_CHANGE
     else:
-        assert hi - lo > 4 * selector_module.LIGHT_CHANGE
+        assert hi - lo > 4 * new_content.LIGHT_CHANGE
     sel = KeyframeSelector(SelectorConfig(mode="quality"), trigger=Scripted([0, 21]))
     out = [k for i, f in enumerate(frames) for k in sel.push(f, i / 25.0)] + sel.finish()
     assert out[1].base_frame == 21 and out[1].frame == 22
