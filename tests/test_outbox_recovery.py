@@ -7,6 +7,7 @@ killed half-way, a full disk, and the read-only commands.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import os
 import shutil
@@ -242,14 +243,14 @@ def test_kill9_of_the_uplink_mid_drain_loses_nothing_and_stores_each_item_once(t
         proc.wait()
         got = set(on_ground())
         assert 0 < len(got) < 10
-        with Outbox(cfg(root), readonly=True) as box:
-            left = {i.id for i in box.list()}
-        assert left | got == set(sums)  # an acked item may be left: never lost
         # A kill between an ack's commit and its file's unlink leaves that file behind with an
         # "acked" tombstone (edge/outbox/index.py); the next writable open finishes the unlink.
-        files = item_files(root)
-        with sqlite3.connect(f"file:{root / 'outbox.db'}?mode=ro", uri=True) as db:
+        with Outbox(cfg(root), readonly=True) as box, \
+                contextlib.closing(sqlite3.connect(f"file:{box.db_path}?mode=ro", uri=True)) as db:
+            left = {i.id for i in box.list()}
             acked_tombstones = {r[0] for r in db.execute("SELECT id FROM removed WHERE reason='acked'")}
+        files = item_files(root)
+        assert left | got == set(sums)  # an acked item may be left: never lost
         assert left <= files and files - left <= got & acked_tombstones
         r = queue("--root", str(root), "drain", "--http", ground.url, "--rate", "500000", "--timeout", "30")
         assert r.returncode == 0, r.stdout + r.stderr
