@@ -17,6 +17,12 @@ onnxruntime 1.4.4, the [eval] extra), all fed the same input size:
 ``--also`` times more ONNX models in the same interleaved rounds (latency only), e.g. the previous
 release's INT8 beside a new export, so a change is measured against the peer in one run.
 
+``--verifier V`` adds MiniNet FP32 + V and INT8 + V (the text verifier, ``edge.text_verifier``)
+to the accuracy table, and an end-to-end table: per real image (the scored sets' images), the
+whole path from the BGR frame to the text mask, interleaved per image: MiniNet INT8 alone, INT8 +
+verifier, and the peer with its own DB box post-processing. There the verifier's cost depends on
+how many regions each image has, so a random input would not do.
+
 The host line says what the figures hold for (CPU model, ISA tier, VNNI or not).
 """
 
@@ -26,6 +32,7 @@ import argparse
 import json
 import os
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -35,11 +42,33 @@ sys.path.insert(0, str(REPO))
 
 from edge.evaluation.ppocr import peer_model_path  # noqa: E402
 from export.timing import measure_side_by_side  # noqa: E402
-from mininet.data.icdar2015 import parse_id_ranges  # noqa: E402
-from mininet.evaluation import PeerPredictor, evaluate_folder, parse_size  # noqa: E402
+from mininet.data.icdar2015 import IcdarFolder, parse_id_ranges  # noqa: E402
+from mininet.evaluation import PeerPredictor, evaluate_folder, load_predictor, parse_size  # noqa: E402
 from profiles.hostinfo import host_cpu  # noqa: E402
 
 SETS = {"val": ("icdar2015_train", "901-1000"), "test": ("icdar2015", "201-250")}
+
+
+def end_to_end(images: list[np.ndarray], rounds: int, predictors: dict) -> dict[str, dict]:
+    """Per image, each predictor's whole ``predict`` (preprocess, model, post-processing) in turn,
+    the order rotated per image; wall p50 / mean and process CPU ms per image."""
+    names = list(predictors)
+    wall: dict[str, list[float]] = {k: [] for k in names}
+    cpu = {k: 0.0 for k in names}
+    for p in predictors.values():  # warm-up: first-run allocations are not the steady state
+        p.predict(images[0])
+    for r in range(rounds):
+        for i, image in enumerate(images):
+            k = (i + r) % len(names)
+            for name in names[k:] + names[:k]:
+                c, t = time.process_time(), time.perf_counter()
+                predictors[name].predict(image)
+                wall[name].append(time.perf_counter() - t)
+                cpu[name] += time.process_time() - c
+    n = rounds * len(images)
+    return {k: {"p50_ms": round(float(np.median(wall[k])) * 1e3, 3), "mean_ms": round(float(np.mean(wall[k])) * 1e3, 3),
+                "cpu_ms_per_image": round(cpu[k] / n * 1e3, 3), "images": len(images), "rounds": rounds}
+            for k in names}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -54,6 +83,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--per-round", type=int, default=5, help="runs per model per round (default 5)")
     ap.add_argument("--threads", type=int, default=2, help="intra-op threads (default 2)")
     ap.add_argument("--json", type=Path, help="also write the results here")
+    ap.add_argument("--verifier", type=Path, help="text verifier ONNX: also score and time MiniNet + verifier")
+    ap.add_argument("--e2e-rounds", type=int, default=3, help="rounds over the images for the end-to-end table")
     ap.add_argument("--also", action="append", default=[], metavar="LABEL=PATH",
                     help="another ONNX model timed in the same rounds, latency only (repeatable)")
     args = ap.parse_args(argv)
@@ -64,7 +95,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"peers: error: --also wants LABEL=PATH, got {spec!r}", file=sys.stderr)
             return 2
         also[label.strip()] = Path(path)
-    for p in (args.fp32, args.int8, *also.values()):
+    for p in (args.fp32, args.int8, *also.values(), *([args.verifier] if args.verifier else [])):
         if not p.is_file():
             print(f"peers: error: model not found: {p}", file=sys.stderr)
             return 2
@@ -87,7 +118,13 @@ def main(argv: list[str] | None = None) -> int:
           f"{args.threads} threads, spinning off, input {size[0]}x{size[1]}")
 
     models = {"mininet fp32": str(args.fp32), "mininet int8": str(args.int8), "ppocr-det fp32": peer}
+    verified = {}
+    if args.verifier:
+        verified = {"fp32 + verifier": load_predictor(str(args.fp32), size, args.threads, verifier=args.verifier),
+                    "int8 + verifier": load_predictor(str(args.int8), size, args.threads, verifier=args.verifier)}
+        models.update(verified)
     accuracy: dict = {}
+    images: list[np.ndarray] = []
     for name in sets:
         folder, ids = SETS[name]
         path = args.data / folder
@@ -95,6 +132,9 @@ def main(argv: list[str] | None = None) -> int:
             print(f"peers: {name} set skipped: {path} not found", file=sys.stderr)
             continue
         accuracy[name] = {}
+        if verified:
+            data = IcdarFolder(path, parse_id_ranges(ids))
+            images += [data[k][0] for k in range(len(data))]
         for label, model in models.items():
             r = evaluate_folder(model, path, size, ids=parse_id_ranges(ids), threads=args.threads)
             accuracy[name][label] = {k: r[k] for k in ("iou", "precision", "recall", "images")}
@@ -115,6 +155,14 @@ def main(argv: list[str] | None = None) -> int:
         **{f"peer_cpu_over_{label}_cpu": round(lat["ppocr-det fp32"]["cpu_ms_per_run"] / lat[label]["cpu_ms_per_run"], 3)
            for label in also},
     }
+    if verified and images:
+        out["end_to_end"] = end_to_end(images, args.e2e_rounds, {"mininet int8": load_predictor(str(args.int8), size, args.threads),
+                                                "int8 + verifier": verified["int8 + verifier"], "ppocr-det fp32": peer})
+        e = out["end_to_end"]
+        out["ratios"]["end_to_end_peer_p50_over_int8_verifier_p50"] = round(
+            e["ppocr-det fp32"]["p50_ms"] / e["int8 + verifier"]["p50_ms"], 3)
+        out["ratios"]["end_to_end_peer_cpu_over_int8_verifier_cpu"] = round(
+            e["ppocr-det fp32"]["cpu_ms_per_image"] / e["int8 + verifier"]["cpu_ms_per_image"], 3)
     out["load_average_1min"] = round(os.getloadavg()[0], 2)
 
     print(f"\n{'model':16s} " + " ".join(f"{s + ' IoU (P/R)':>22s}" for s in accuracy)
@@ -122,14 +170,20 @@ def main(argv: list[str] | None = None) -> int:
     for label in [*models, *also]:
         cells = [f"{a[label]['iou']:6.1f} ({a[label]['precision']:4.1f}/{a[label]['recall']:4.1f})"
                  if label in a else "(latency only)" for a in accuracy.values()]
-        lv = lat[label]
-        print(f"{label:16s} " + " ".join(f"{c:>22s}" for c in cells)
-              + f" {lv['p50_ms']:8.2f} {lv['min_ms']:8.2f} {lv['cpu_ms_per_run']:8.2f}")
+        lv = lat.get(label)
+        timing = (f" {lv['p50_ms']:8.2f} {lv['min_ms']:8.2f} {lv['cpu_ms_per_run']:8.2f}" if lv
+                  else "  (end to end below)")
+        print(f"{label:16s} " + " ".join(f"{c:>22s}" for c in cells) + timing)
+    if "end_to_end" in out:
+        print(f"\nend to end, BGR frame to text mask, {len(images)} real images x {args.e2e_rounds} rounds, interleaved:")
+        print(f"{'pipeline':16s} {'p50 ms':>8s} {'mean ms':>8s} {'CPU ms':>8s}")
+        for label, v in out["end_to_end"].items():
+            print(f"{label:16s} {v['p50_ms']:8.2f} {v['mean_ms']:8.2f} {v['cpu_ms_per_image']:8.2f}")
     print()
     for k, v in out["ratios"].items():
         print(f"{k}: {v}")
     for name, a in accuracy.items():
-        for label in ("mininet fp32", "mininet int8"):
+        for label in ("mininet fp32", "mininet int8", *verified):
             print(f"{name}: {label} - peer IoU: {a[label]['iou'] - a['ppocr-det fp32']['iou']:+.2f} points")
         print(f"{name}: int8 - fp32 IoU: {a['mininet int8']['iou'] - a['mininet fp32']['iou']:+.2f} points")
     print(f"load average (1 min): {out['load_average_1min']} (above 2 on a 2-core host, p50 ratios are noise)")

@@ -30,6 +30,11 @@ def build_parser() -> cli.Parser:
     ap.add_argument("--compare", metavar="MODEL_B",
                     help="also evaluate MODEL_B on the same images and print B - A text IoU with a 95 %% "
                          "paired bootstrap interval over images (is a new checkpoint really better?)")
+    ap.add_argument("--verifier", metavar="ONNX",
+                    help="pass MODEL's text regions through this text verifier (edge-train-verifier makes one; "
+                         "models/mininet-text/text-verifier.onnx is the shipped one)")
+    ap.add_argument("--compare-verifier", metavar="ONNX", help="the same for MODEL_B (e.g. MODEL_B = MODEL: what the "
+                                                              "verifier buys, paired)")
     ap.add_argument("--bootstrap", type=int, default=4000, metavar="N", help="bootstrap resamples for --compare")
     cli.add_json(ap, "the whole result (one object)")
     cli.add_alias(ap, "--progress", dest="old_progress", action="store_true")  # progress is on by default now
@@ -52,6 +57,8 @@ def _human(result: dict) -> str:
     def one(r: dict) -> str:
         m = r.get("model", {})
         name = m.get("path") or m.get("name") or "model"
+        if m.get("verifier"):
+            name += f" + verifier {m['verifier']}"
         return (f"{name}: text IoU {r['iou']:.2f} %, precision {r['precision']:.2f} %, recall {r['recall']:.2f} % "
                 f"on {r['images']} images at {r['input_size']}")
     if "delta" in result:
@@ -79,6 +86,11 @@ def main(argv: list[str] | None = None) -> int:
                 raise ValueError(f"--threads must be >= 1, got {args.threads}")
             for m in [args.model] + ([args.compare] if args.compare else []):
                 _check_model(m)
+            if args.compare_verifier and not args.compare:
+                raise ValueError("--compare-verifier needs --compare MODEL_B")
+            for v in (args.verifier, args.compare_verifier):
+                if v and not Path(v).is_file():
+                    raise ValueError(f"text verifier not found: {v}")
             if not Path(args.folder).is_dir():
                 raise ValueError(f"ICDAR folder not found: {args.folder}")
         except ValueError as e:
@@ -89,10 +101,11 @@ def main(argv: list[str] | None = None) -> int:
             try:
                 if args.compare:
                     result = compare_folder(args.model, args.compare, args.folder, size, ids=ids,
-                                            threads=args.threads, boot=args.bootstrap, progress=prog)
+                                            threads=args.threads, boot=args.bootstrap, progress=prog,
+                                            verifiers=(args.verifier, args.compare_verifier))
                 else:
                     result = evaluate_folder(args.model, args.folder, size, ids=ids, threads=args.threads,
-                                             progress=prog)
+                                             progress=prog, verifier=args.verifier)
             except (ValueError, TypeError, RuntimeError) as e:
                 raise cli.UsageError(str(e)) from None
         print(json.dumps(result, indent=2) if args.json else _human(result))

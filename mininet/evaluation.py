@@ -21,7 +21,7 @@ from mininet.data.icdar2015 import IGNORE_INDEX, IcdarFolder
 
 __all__ = [
     "SegmentationMetrics", "binary_scores", "Predictor", "TorchPredictor", "OnnxPredictor", "PeerPredictor",
-    "load_predictor", "PEER_MODELS",
+    "VerifiedPredictor", "load_predictor", "PEER_MODELS",
     "evaluate_folder", "compare_folder", "paired_iou_difference", "parse_size",
 ]
 
@@ -108,6 +108,10 @@ class Predictor:
     def predict(self, image: np.ndarray) -> np.ndarray:
         raise NotImplementedError
 
+    def logit_map(self, image: np.ndarray) -> np.ndarray:
+        """The binary logit l_text - l_background (float32 H × W at the input size) of a two-class model."""
+        raise TypeError(f"{type(self).__name__} has no logit map (a text verifier needs a MiniNet model)")
+
 
 class TorchPredictor(Predictor):
     def __init__(self, model, input_size: tuple[int, int], class_names: list[str] | None = None,
@@ -126,6 +130,12 @@ class TorchPredictor(Predictor):
         with self.torch.inference_mode():
             logits = self.model(x)
         return logits.argmax(1)[0].to("cpu", self.torch.uint8).numpy()
+
+    def logit_map(self, image: np.ndarray) -> np.ndarray:
+        x = self.torch.from_numpy(preprocess(image, self.input_size)).to(self.device)
+        with self.torch.inference_mode():
+            logits = self.model(x)[0].float().cpu().numpy()
+        return _binary_logit(logits, self.class_names)
 
 
 class OnnxPredictor(Predictor):
@@ -170,6 +180,46 @@ class OnnxPredictor(Predictor):
             return out[0].astype(np.uint8)
         raise ValueError(f"unexpected ONNX output shape {out.shape}")
 
+    def logit_map(self, image: np.ndarray) -> np.ndarray:
+        out = np.asarray(self.session.run(None, {self.input_name: preprocess(image, self.input_size, self.contract)})[0])
+        if out.ndim != 4 or not np.issubdtype(out.dtype, np.floating):
+            raise ValueError(f"{self.description['path']}: output {out.shape} {out.dtype} is not logits")
+        return _binary_logit(out[0], self.class_names)
+
+
+def _binary_logit(logits: np.ndarray, class_names: list[str]) -> np.ndarray:
+    """C × H × W logits (C = 1: already l_text - l_background; C = 2) -> H × W float32 margin."""
+    if logits.shape[0] == 1:
+        return logits[0].astype(np.float32)
+    if logits.shape[0] != 2:
+        raise ValueError(f"a text verifier needs a two-class model, this one has {logits.shape[0]} classes")
+    t = class_names.index("text") if "text" in class_names else 1
+    return (logits[t] - logits[1 - t]).astype(np.float32)
+
+
+class VerifiedPredictor(Predictor):
+    """A MiniNet predictor whose text regions pass through a text verifier (``edge.text_verifier``):
+    the label map is the model's text mask without the regions the verifier rejects."""
+
+    def __init__(self, inner: Predictor, verifier_path: str | Path):
+        from edge.text_verifier import TextVerifier, TextVerifierError
+
+        try:
+            self.verifier = TextVerifier(verifier_path, threads=1)  # one thread: less CPU per image than two
+        except TextVerifierError as e:
+            raise ValueError(str(e)) from None
+        self.inner = inner
+        self.input_size = inner.input_size
+        self.class_names = ["background", "text"]
+        self.description = {**inner.description, "verifier": str(verifier_path),
+                            "verifier_threshold": self.verifier.threshold}
+
+    def predict(self, image: np.ndarray) -> np.ndarray:
+        return self.verifier.filter(image, self.inner.logit_map(image)).astype(np.uint8)
+
+    def logit_map(self, image: np.ndarray) -> np.ndarray:
+        return self.inner.logit_map(image)
+
 
 class PeerPredictor(Predictor):
     """The off-the-shelf text detector (PP-OCRv4 det, ``edge.evaluation.ppocr``) fed the same input
@@ -193,9 +243,14 @@ PEER_MODELS = ("ppocr-det",)
 
 
 def load_predictor(model, input_size: tuple[int, int] | None = None, threads: int | None = None,
-                   device: str = "cpu") -> Predictor:
+                   device: str = "cpu", verifier: str | Path | None = None) -> Predictor:
     """``model``: a checkpoint path (.pt/.pth), an ONNX path (.onnx), an ``nn.Module``, or the name
-    of a peer (``ppocr-det``: PP-OCRv4's detector, at ``input_size``, default 512x256)."""
+    of a peer (``ppocr-det``: PP-OCRv4's detector, at ``input_size``, default 512x256).
+    ``verifier``: a text verifier (``edge.text_verifier``) applied to the model's text regions."""
+    if verifier is not None:
+        if isinstance(model, str) and model in PEER_MODELS and not Path(model).exists():
+            raise ValueError("a text verifier applies to a MiniNet model, not to the peer")
+        return VerifiedPredictor(load_predictor(model, input_size, threads, device), verifier)
     if isinstance(model, Predictor):
         return model
     if isinstance(model, str) and model in PEER_MODELS and not Path(model).exists():
@@ -267,7 +322,7 @@ def _result(predictor: Predictor, data: IcdarFolder, folder, counts: np.ndarray,
 def evaluate_folder(model, folder: str | Path, input_size: tuple[int, int] | None = None, *,
                     ids: set[int] | None = None, threads: int | None = None, device: str = "cpu",
                     progress: Callable[[int, int], None] | None = None,
-                    per_image: bool = False) -> dict[str, Any]:
+                    per_image: bool = False, verifier: str | Path | None = None) -> dict[str, Any]:
     """Binary text metrics of ``model`` on an ICDAR-2015-layout folder.
 
     Each image is preprocessed to the model input (``edge.contract.preprocess``), predicted, the
@@ -277,7 +332,7 @@ def evaluate_folder(model, folder: str | Path, input_size: tuple[int, int] | Non
     ``per_image``: also ``per_image_counts``, each image's text (tp, fp, fn) pixels, for paired
     comparisons (``paired_iou_difference``).
     """
-    predictor = load_predictor(model, input_size, threads, device)
+    predictor = load_predictor(model, input_size, threads, device, verifier)
     data = IcdarFolder(folder, ids)
     t0 = time.perf_counter()
     counts, infer = _image_counts([predictor], data, progress)
@@ -290,10 +345,11 @@ def evaluate_folder(model, folder: str | Path, input_size: tuple[int, int] | Non
 def compare_folder(model_a, model_b, folder: str | Path, input_size: tuple[int, int] | None = None, *,
                    ids: set[int] | None = None, threads: int | None = None, device: str = "cpu",
                    boot: int = 4000, seed: int = 0,
-                   progress: Callable[[int, int], None] | None = None) -> dict[str, Any]:
+                   progress: Callable[[int, int], None] | None = None,
+                   verifiers: tuple[str | Path | None, str | Path | None] = (None, None)) -> dict[str, Any]:
     """Both models' metrics on the same images (as ``evaluate_folder``) and b − a text IoU with
     its paired bootstrap interval (``paired_iou_difference``), under ``delta``."""
-    predictors = [load_predictor(m, input_size, threads, device) for m in (model_a, model_b)]
+    predictors = [load_predictor(m, input_size, threads, device, v) for m, v in zip((model_a, model_b), verifiers)]
     data = IcdarFolder(folder, ids)
     t0 = time.perf_counter()
     counts, infer = _image_counts(predictors, data, progress)

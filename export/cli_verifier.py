@@ -1,0 +1,109 @@
+"""``edge-train-verifier``: train the text verifier (``edge.text_verifier``) for one MiniNet model
+and export it to ONNX.
+
+The verifier learns from the regions that this model finds on labelled images, so it belongs to
+the model it was trained with: its metadata names that model's SHA-256. Give it training images
+only; the validation images are for ``edge-eval-seg --compare … --compare-verifier``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import sys
+from pathlib import Path
+
+from edge import cli
+
+PROG = "edge-train-verifier"
+
+
+def build_parser() -> cli.Parser:
+    ap = cli.make_parser(PROG, "Train the text verifier for a MiniNet text model on labelled ICDAR-2015-layout "
+                               "folders and export it to ONNX (needs the [train] extra).")
+    ap.add_argument("model", help="the MiniNet text model whose regions it verifies (.pt checkpoint or ONNX)")
+    ap.add_argument("--data", action="append", required=True, metavar="DIR[:IDS]",
+                    help="labelled training folder, optionally with image ids, e.g. "
+                         "../shared/data/icdar2015_train:1-900 (repeatable)")
+    ap.add_argument("-o", "--out", required=True, metavar="ONNX", help="where to write the verifier")
+    ap.add_argument("--epochs", type=int, default=20)
+    ap.add_argument("--threshold", type=float, default=0.5, help="keep a region at this probability or more")
+    ap.add_argument("--width", type=int, default=8, help="channels of the first conv block (doubling twice after)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--threads", type=int, default=2, help="torch CPU threads")
+    cli.add_json(ap, "the training summary")
+    return ap
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+
+    def body() -> int:
+        cli.require_extra(PROG, "train", ["torch", "onnx"])
+        from mininet.data.icdar2015 import parse_id_ranges
+
+        try:
+            model = Path(args.model)
+            if not model.is_file():
+                raise ValueError(f"model not found: {model}")
+            folders = []
+            for spec in args.data:
+                folder, _, ids = spec.partition(":") if not Path(spec).is_dir() else (spec, "", "")
+                if not Path(folder).is_dir():
+                    raise ValueError(f"training folder not found: {folder}")
+                folders.append((folder, parse_id_ranges(ids) if ids else None))
+            if min(args.epochs, args.threads, args.width) < 1 or not 0.0 < args.threshold < 1.0:
+                raise ValueError("--epochs, --threads and --width must be >= 1 and --threshold in (0, 1)")
+        except ValueError as e:
+            raise cli.UsageError(str(e)) from None
+
+        import torch
+
+        from edge.text_verifier import CropSpec
+        from mininet.evaluation import load_predictor
+        from export.verifier import export_verifier
+        from mininet.verifier import VerifierRecipe, collect_examples, train_verifier
+
+        torch.set_num_threads(args.threads)
+        try:
+            predictor = load_predictor(str(model), threads=args.threads)
+        except (ValueError, TypeError, RuntimeError) as e:
+            raise cli.UsageError(str(e)) from None
+        spec, recipe = CropSpec(), VerifierRecipe(epochs=args.epochs, threshold=args.threshold, seed=args.seed,
+                                                 width=args.width)
+        with cli.Progress(PROG, enabled=args.verbosity >= 0, unit="images") as bar:
+            bar.stage("collecting regions")
+            try:
+                examples = collect_examples(predictor.logit_map, folders, spec,
+                                            progress=lambda i, n: bar.update(i, n))
+            except (ValueError, TypeError) as e:
+                raise cli.UsageError(str(e)) from None
+            bar.stage("training")
+            net, summary = train_verifier(examples, recipe, progress=lambda i, n: bar.update(i, n))
+        summary.update({"model": str(model), "model_sha256": _sha256(model),
+                        "data": [f"{f}:{args.data[i].partition(':')[2] or 'all'}" for i, (f, _) in enumerate(folders)]})
+        try:
+            out = export_verifier(net, args.out, spec, recipe,
+                                  extra={"model_sha256": summary["model_sha256"], "data": summary["data"]})
+        except OSError as e:
+            raise cli.RuntimeFailure(f"cannot write {args.out}: {e.strerror or e}") from None
+        summary["out"] = str(out)
+        print(json.dumps(summary, indent=2) if args.json else
+              f"{PROG}: {summary['regions']} regions ({summary['text_regions']} text) from "
+              f"{len(folders)} folder(s), {summary['parameters']} parameters, "
+              f"{summary['train_seconds']:.0f} s of training; wrote {out}")
+        return cli.EXIT_OK
+
+    return cli.run_command(PROG, body)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

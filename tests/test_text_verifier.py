@@ -1,0 +1,203 @@
+"""The text verifier: regions and their inputs (edge.text_verifier), its ONNX contract and errors,
+training and export (mininet.verifier), and edge-train-verifier / edge-eval-seg --verifier."""
+
+from __future__ import annotations
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from edge.text_verifier import (FEATURES, META_VERIFIER, CropSpec, TextVerifier, TextVerifierError, find_regions,
+                                region_inputs)
+from helpers import make_red_text_model
+
+onnx = pytest.importorskip("onnx")
+
+
+def _settings(**kw) -> dict:
+    return {"crop_width": 96, "crop_height": 32, "margin": 0.3, "threshold": 0.5, "map_threshold": 0.0,
+            "features": list(FEATURES), **kw}
+
+
+def make_max_logit_verifier(path, settings: dict | None = None, inputs=("crops", "features")):
+    """A hand-built verifier: probability sigmoid(4 * (max_logit - 2)), so a region stays exactly
+    when its highest logit is at least 2. The crops input is declared but not used."""
+    from onnx import TensorProto, helper
+
+    nodes = [
+        helper.make_node("Gather", [inputs[1], "col"], ["top"], axis=1),
+        helper.make_node("Sub", ["top", "two"], ["d"]),
+        helper.make_node("Mul", ["d", "four"], ["z"]),
+        helper.make_node("Sigmoid", ["z"], ["text_probability"]),
+    ]
+    graph = helper.make_graph(
+        nodes, "max_logit_verifier",
+        [helper.make_tensor_value_info(inputs[0], TensorProto.FLOAT, ["K", 2, 32, 96]),
+         helper.make_tensor_value_info(inputs[1], TensorProto.FLOAT, ["K", len(FEATURES)])],
+        [helper.make_tensor_value_info("text_probability", TensorProto.FLOAT, ["K"])],
+        [helper.make_tensor("col", TensorProto.INT64, [], [FEATURES.index("max_logit")]),
+         helper.make_tensor("two", TensorProto.FLOAT, [], [2.0]),
+         helper.make_tensor("four", TensorProto.FLOAT, [], [4.0])],
+    )
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    model.ir_version = 8
+    if settings is not False:
+        p = model.metadata_props.add()
+        p.key, p.value = META_VERIFIER, json.dumps(settings or _settings())
+    onnx.save(model, str(path))
+    return path
+
+
+def two_region_map() -> np.ndarray:
+    m = np.full((64, 128), -3.0, np.float32)
+    m[10:20, 10:50] = 3.0   # confident, wide: kept by the max-logit verifier
+    m[40:50, 80:90] = 1.0   # weak: rejected
+    return m
+
+
+def test_regions_and_their_features_come_from_the_map_and_the_frame():
+    lm = two_region_map()
+    lm[12, 12] = 5.0
+    regions = find_regions(lm)
+    assert regions.count == 2
+    frame = np.full((256, 512, 3), 128, np.uint8)  # 4x the map: boxes scale to the frame
+    frame[40:80, 40:200] = (0, 0, 0)
+    crops, feats = region_inputs(frame, lm, regions)
+    assert crops.shape == (2, 2, 32, 96) and feats.shape == (2, len(FEATURES))
+    f = dict(zip(FEATURES, feats[0]))
+    assert f["log_area"] == pytest.approx(np.log(400))
+    assert f["max_logit"] == pytest.approx(5.0)
+    assert f["mean_logit"] == pytest.approx((399 * 3 + 5) / 400)
+    assert f["log_aspect"] == pytest.approx(np.log(40 / 10))
+    assert f["fill"] == pytest.approx(1.0)
+    assert f["crop_contrast"] > 0.5  # the dark block under the first region, in the frame
+    assert dict(zip(FEATURES, feats[1]))["crop_contrast"] == pytest.approx(0.0)
+    # the logit channel: the region's own logits scaled, everything else at the floor
+    assert crops[0, 1].max() == pytest.approx(5.0 / 4.0, abs=0.3) and crops[0, 1].min() == pytest.approx(-1.0)
+
+
+def test_filter_keeps_the_regions_the_verifier_accepts(tmp_path):
+    v = TextVerifier(make_max_logit_verifier(tmp_path / "v.onnx"))
+    lm = two_region_map()
+    frame = np.full((64, 128, 3), 100, np.uint8)
+    scores = v.scores(frame, lm)
+    assert scores[0] > 0.9 and scores[1] < 0.1
+    mask = v.filter(frame, lm)
+    assert mask.shape == lm.shape
+    assert mask[15, 30] and not mask[45, 85] and mask.sum() == 400
+    assert not v.filter(frame, np.full((64, 128), -1.0, np.float32)).any()  # no regions: nothing to run
+
+
+def test_threshold_comes_from_the_file(tmp_path):
+    v = TextVerifier(make_max_logit_verifier(tmp_path / "v.onnx", _settings(threshold=0.01)))
+    assert v.filter(np.zeros((64, 128, 3), np.uint8), two_region_map()).sum() == 400 + 100
+
+
+@pytest.mark.parametrize("case, match", [
+    ("missing", "text verifier not found"),
+    ("corrupt", "cannot load text verifier"),
+    ("no-metadata", "no mininet_edge.text_verifier metadata"),
+    ("other-features", "feature list differs"),
+    ("wrong-inputs", "expected \\['crops', 'features'\\]"),
+])
+def test_bad_verifier_files_give_one_line_errors(tmp_path, case, match):
+    p = tmp_path / "v.onnx"
+    if case == "corrupt":
+        p.write_bytes(b"not an onnx file")
+    elif case == "no-metadata":
+        make_max_logit_verifier(p, settings=False)
+    elif case == "other-features":
+        make_max_logit_verifier(p, _settings(features=list(FEATURES[:-1])))
+    elif case == "wrong-inputs":
+        make_max_logit_verifier(p, inputs=("image", "features"))
+    with pytest.raises(TextVerifierError, match=match) as e:
+        TextVerifier(p)
+    assert "\n" not in str(e.value)
+
+
+# --- training, export and the commands ------------------------------------------------------
+
+def make_red_word_folder(root, n: int, seed: int):
+    """Images whose words are wide red bars (labelled) and whose clutter is red squares (not
+    labelled): the red-text model finds both, only the shape tells them apart."""
+    (root / "images").mkdir(parents=True)
+    (root / "gt").mkdir()
+    rng = np.random.default_rng(seed)
+    for i in range(1, n + 1):
+        img = np.full((200, 320, 3), 90, np.uint8)
+        lines = []
+        for row in range(3):
+            y = 15 + 60 * row
+            x = int(rng.integers(5, 60))
+            img[y:y + 16, x:x + 90] = (0, 0, 255)
+            img[y + 4:y + 12, x + 6:x + 84:12] = (0, 0, 120)  # strokes
+            lines.append(f"{x},{y},{x + 89},{y},{x + 89},{y + 15},{x},{y + 15},WORD")
+            s = int(rng.integers(22, 34))
+            sx = int(rng.integers(170, 320 - s - 5))
+            img[y:y + s, sx:sx + s] = (0, 0, 255)
+        cv2.imwrite(str(root / "images" / f"img_{i}.png"), img)
+        (root / "gt" / f"gt_img_{i}.txt").write_text("\n".join(lines) + "\n")
+    return root
+
+
+@pytest.mark.slow
+def test_trained_verifier_removes_clutter_and_raises_iou(tmp_path, capsys):
+    pytest.importorskip("torch")
+    from mininet.cli_eval import main as eval_main
+    from export.cli_verifier import main as train_main
+
+    model = make_red_text_model(tmp_path / "red.onnx", 128, 64)
+    train = make_red_word_folder(tmp_path / "train", 24, seed=0)
+    val = make_red_word_folder(tmp_path / "val", 6, seed=1)
+    out = tmp_path / "verifier.onnx"
+    assert train_main([str(model), "--data", f"{train}:1-24", "-o", str(out), "--epochs", "25",
+                       "--threads", "1", "--json", "-q"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["regions"] == 24 * 6 and summary["text_regions"] == 24 * 3
+    meta = json.loads(TextVerifier(out).session.get_modelmeta().custom_metadata_map[META_VERIFIER])
+    assert meta["features"] == list(FEATURES) and meta["data"] == [f"{train}:1-24"]
+    assert len(meta["model_sha256"]) == 64
+
+    assert eval_main([str(model), str(val), "--compare", str(model), "--compare-verifier", str(out),
+                      "--json", "-q", "--bootstrap", "200"]) == 0
+    r = json.loads(capsys.readouterr().out)
+    assert r["b"]["precision"] > r["a"]["precision"] + 20  # the squares are gone
+    assert r["b"]["recall"] >= r["a"]["recall"] - 5        # the words are not
+    assert r["delta"]["iou"] > 10 and r["b"]["model"]["verifier"] == str(out)
+
+
+def test_exported_verifier_matches_torch_for_any_region_count(tmp_path):
+    torch = pytest.importorskip("torch")
+    from export.verifier import export_verifier
+    from mininet.verifier import TextVerifierNet, VerifierRecipe
+
+    torch.manual_seed(0)
+    net = TextVerifierNet(np.arange(len(FEATURES), dtype=np.float32), np.full(len(FEATURES), 2.0, np.float32)).eval()
+    path = export_verifier(net, tmp_path / "v.onnx", CropSpec(), VerifierRecipe(threshold=0.4))
+    v = TextVerifier(path)
+    assert v.threshold == pytest.approx(0.4) and v.spec == CropSpec()
+    rng = np.random.default_rng(0)
+    for k in (1, 7):
+        crops = rng.standard_normal((k, 2, 32, 96)).astype(np.float32)
+        feats = rng.standard_normal((k, len(FEATURES))).astype(np.float32)
+        got = v.session.run(None, {"crops": crops, "features": feats})[0]
+        with torch.no_grad():
+            want = net(torch.from_numpy(crops), torch.from_numpy(feats)).numpy()
+        assert got.shape == (k,) and np.allclose(got, want, atol=1e-5)
+
+
+def test_cli_errors_are_one_line(tmp_path, capsys):
+    pytest.importorskip("torch")
+    from mininet.cli_eval import main as eval_main
+    from export.cli_verifier import main as train_main
+
+    model = make_red_text_model(tmp_path / "red.onnx", 128, 64)
+    assert train_main([str(model), "--data", str(tmp_path / "nowhere"), "-o", str(tmp_path / "v.onnx")]) == 2
+    assert "training folder not found" in capsys.readouterr().err
+    folder = make_red_word_folder(tmp_path / "d", 1, seed=0)
+    assert eval_main([str(model), str(folder), "--verifier", str(tmp_path / "missing.onnx")]) == 2
+    assert "text verifier not found" in capsys.readouterr().err
+    assert eval_main(["ppocr-det", str(folder), "--verifier", str(make_max_logit_verifier(tmp_path / "v.onnx"))]) == 2
+    assert "not to the peer" in capsys.readouterr().err
