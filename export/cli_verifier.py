@@ -26,10 +26,10 @@ def build_parser() -> cli.Parser:
                     help="labelled training folder, optionally with image ids, e.g. "
                          "../shared/data/icdar2015_train:1-900 (repeatable)")
     ap.add_argument("-o", "--out", required=True, metavar="ONNX", help="where to write the verifier")
-    ap.add_argument("--epochs", type=int, default=20)
+    ap.add_argument("--epochs", type=int, default=20, help="passes over the regions")
     ap.add_argument("--threshold", type=float, default=0.5, help="keep a region at this probability or more")
     ap.add_argument("--width", type=int, default=8, help="channels of the first conv block (doubling twice after)")
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--seed", type=int, default=0, help="torch seed: the same seed and data give the same file")
     ap.add_argument("--threads", type=int, default=2, help="torch CPU threads")
     cli.add_json(ap, "the training summary")
     return ap
