@@ -12,7 +12,7 @@ onnxruntime 1.4.4, the [eval] extra), all fed the same input size:
 
     python bench/peers.py --fp32 build/export/model.onnx --int8 build/export/model.int8.onnx \
         [--data ../shared/data] [--input-size 512x256] [--rounds 8] [--json out.json] \
-        [--also LABEL=PATH ...]
+        [--also LABEL=PATH ...] [--verifier models/mininet-text/text-verifier.onnx]
 
 ``--also`` times more ONNX models in the same interleaved rounds (latency only), e.g. the previous
 release's INT8 beside a new export, so a change is measured against the peer in one run.
