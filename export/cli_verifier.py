@@ -28,6 +28,9 @@ def build_parser() -> cli.Parser:
     ap.add_argument("-o", "--out", required=True, metavar="ONNX", help="where to write the verifier")
     ap.add_argument("--epochs", type=int, default=20, help="passes over the regions")
     ap.add_argument("--threshold", type=float, default=0.5, help="keep a region at this probability or more")
+    ap.add_argument("--map-threshold", type=float, default=0.0,
+                    help="regions are where the model's text logit is above this (below 0: more candidates, "
+                         "for the verifier to sort out)")
     ap.add_argument("--width", type=int, default=8, help="channels of the first conv block (doubling twice after)")
     ap.add_argument("--seed", type=int, default=0, help="torch seed: the same seed and data give the same file")
     ap.add_argument("--threads", type=int, default=2, help="torch CPU threads")
@@ -82,7 +85,7 @@ def main(argv: list[str] | None = None) -> int:
         with cli.Progress(PROG, enabled=args.verbosity >= 0, unit="images") as bar:
             bar.stage("collecting regions")
             try:
-                examples = collect_examples(predictor.logit_map, folders, spec,
+                examples = collect_examples(predictor.logit_map, folders, spec, args.map_threshold,
                                             progress=lambda i, n: bar.update(i, n))
             except (ValueError, TypeError) as e:
                 raise cli.UsageError(str(e)) from None
@@ -92,7 +95,8 @@ def main(argv: list[str] | None = None) -> int:
                         "data": [f"{f}:{args.data[i].partition(':')[2] or 'all'}" for i, (f, _) in enumerate(folders)]})
         try:
             out = export_verifier(net, args.out, spec, recipe,
-                                  extra={"model_sha256": summary["model_sha256"], "data": summary["data"]})
+                                  extra={"model_sha256": summary["model_sha256"], "data": summary["data"]},
+                                  map_threshold=args.map_threshold)
         except OSError as e:
             raise cli.RuntimeFailure(f"cannot write {args.out}: {e.strerror or e}") from None
         summary["out"] = str(out)

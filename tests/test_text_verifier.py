@@ -95,6 +95,14 @@ def test_threshold_comes_from_the_file(tmp_path):
     assert v.filter(np.zeros((64, 128, 3), np.uint8), two_region_map()).sum() == 400 + 100
 
 
+def test_map_threshold_comes_from_the_file(tmp_path):
+    # regions where the logit is above 2: only the confident one exists, the weak one is not a candidate
+    v = TextVerifier(make_max_logit_verifier(tmp_path / "v.onnx", _settings(threshold=0.01, map_threshold=2.0)))
+    lm = two_region_map()
+    assert len(v.scores(np.zeros((64, 128, 3), np.uint8), lm)) == 1
+    assert v.filter(np.zeros((64, 128, 3), np.uint8), lm).sum() == 400
+
+
 @pytest.mark.parametrize("case, match", [
     ("missing", "text verifier not found"),
     ("corrupt", "cannot load text verifier"),
