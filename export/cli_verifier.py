@@ -32,7 +32,7 @@ def build_parser() -> cli.Parser:
                     help="regions are where the model's text logit is above this (below 0: more candidates, "
                          "for the verifier to sort out)")
     ap.add_argument("--width", type=int, default=8, help="channels of the first conv block (doubling twice after)")
-    ap.add_argument("--seed", type=int, default=0, help="torch seed: the same seed and data give the same file")
+    ap.add_argument("--seed", type=int, default=0, help="torch seed: the same seed and data give the same weights")
     ap.add_argument("--threads", type=int, default=2, help="torch CPU threads")
     cli.add_json(ap, "the training summary")
     return ap
@@ -57,12 +57,13 @@ def main(argv: list[str] | None = None) -> int:
             model = Path(args.model)
             if not model.is_file():
                 raise ValueError(f"model not found: {model}")
-            folders = []
+            folders, labels = [], []  # labels: what the file's metadata says it learnt from
             for spec in args.data:
                 folder, _, ids = spec.partition(":") if not Path(spec).is_dir() else (spec, "", "")
                 if not Path(folder).is_dir():
                     raise ValueError(f"training folder not found: {folder}")
                 folders.append((folder, parse_id_ranges(ids) if ids else None))
+                labels.append(f"{folder}:{ids or 'all'}")
             if min(args.epochs, args.threads, args.width) < 1 or not 0.0 < args.threshold < 1.0:
                 raise ValueError("--epochs, --threads and --width must be >= 1 and --threshold in (0, 1)")
         except ValueError as e:
@@ -71,8 +72,8 @@ def main(argv: list[str] | None = None) -> int:
         import torch
 
         from edge.text_verifier import CropSpec
-        from mininet.evaluation import load_predictor
         from export.verifier import export_verifier
+        from mininet.evaluation import load_predictor
         from mininet.verifier import VerifierRecipe, collect_examples, train_verifier
 
         torch.set_num_threads(args.threads)
@@ -91,8 +92,7 @@ def main(argv: list[str] | None = None) -> int:
                 raise cli.UsageError(str(e)) from None
             bar.stage("training")
             net, summary = train_verifier(examples, recipe, progress=lambda i, n: bar.update(i, n))
-        summary.update({"model": str(model), "model_sha256": _sha256(model),
-                        "data": [f"{f}:{args.data[i].partition(':')[2] or 'all'}" for i, (f, _) in enumerate(folders)]})
+        summary.update({"model": str(model), "model_sha256": _sha256(model), "data": labels})
         try:
             out = export_verifier(net, args.out, spec, recipe,
                                   extra={"model_sha256": summary["model_sha256"], "data": summary["data"]},
