@@ -113,7 +113,7 @@ class TextVerifier:
     """The exported verifier on ONNX Runtime. ``keep(image, logit_map)`` says which regions stay;
     ``filter`` returns the map's text mask without the rejected ones."""
 
-    def __init__(self, path: str | Path, threads: int | None = 1):
+    def __init__(self, path: str | Path, threads: int | None = 1):  # one thread: less CPU per map than two
         path = Path(path)
         if not path.is_file():
             raise TextVerifierError(f"text verifier not found: {path}")

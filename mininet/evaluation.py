@@ -125,17 +125,16 @@ class TorchPredictor(Predictor):
         self.class_names = list(class_names or (["background", "text"] if n == 2 else [str(i) for i in range(n)]))
         self.description = description or {"kind": "torch", "arch": type(model).__name__.lower()}
 
-    def predict(self, image: np.ndarray) -> np.ndarray:
+    def _logits(self, image: np.ndarray):
         x = self.torch.from_numpy(preprocess(image, self.input_size)).to(self.device)
         with self.torch.inference_mode():
-            logits = self.model(x)
-        return logits.argmax(1)[0].to("cpu", self.torch.uint8).numpy()
+            return self.model(x)
+
+    def predict(self, image: np.ndarray) -> np.ndarray:
+        return self._logits(image).argmax(1)[0].to("cpu", self.torch.uint8).numpy()
 
     def logit_map(self, image: np.ndarray) -> np.ndarray:
-        x = self.torch.from_numpy(preprocess(image, self.input_size)).to(self.device)
-        with self.torch.inference_mode():
-            logits = self.model(x)[0].float().cpu().numpy()
-        return _binary_logit(logits, self.class_names)
+        return _binary_logit(self._logits(image)[0].float().cpu().numpy(), self.class_names)
 
 
 class OnnxPredictor(Predictor):
@@ -168,10 +167,12 @@ class OnnxPredictor(Predictor):
         self.description = {"kind": "onnx", "path": str(path), "arch": meta.get(META_ARCHITECTURE),
                             "precision": meta.get(META_PRECISION)}
 
-    def predict(self, image: np.ndarray) -> np.ndarray:
+    def _output(self, image: np.ndarray) -> np.ndarray:
         x = preprocess(image, self.input_size, self.contract)
-        out = self.session.run(None, {self.input_name: x})[0]
-        out = np.asarray(out)
+        return np.asarray(self.session.run(None, {self.input_name: x})[0])
+
+    def predict(self, image: np.ndarray) -> np.ndarray:
+        out = self._output(image)
         if out.ndim == 4 and (out.shape[1] > 1 or np.issubdtype(out.dtype, np.floating)):
             return labels_from_logits(out)[0].astype(np.uint8)  # logits, or one binary logit, NCHW
         if out.ndim == 4:                           # one channel of labels
@@ -181,7 +182,7 @@ class OnnxPredictor(Predictor):
         raise ValueError(f"unexpected ONNX output shape {out.shape}")
 
     def logit_map(self, image: np.ndarray) -> np.ndarray:
-        out = np.asarray(self.session.run(None, {self.input_name: preprocess(image, self.input_size, self.contract)})[0])
+        out = self._output(image)
         if out.ndim != 4 or not np.issubdtype(out.dtype, np.floating):
             raise ValueError(f"{self.description['path']}: output {out.shape} {out.dtype} is not logits")
         return _binary_logit(out[0], self.class_names)
@@ -205,7 +206,7 @@ class VerifiedPredictor(Predictor):
         from edge.text_verifier import TextVerifier, TextVerifierError
 
         try:
-            self.verifier = TextVerifier(verifier_path, threads=1)  # one thread: less CPU per image than two
+            self.verifier = TextVerifier(verifier_path)
         except TextVerifierError as e:
             raise ValueError(str(e)) from None
         self.inner = inner

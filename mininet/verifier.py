@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import time
 from dataclasses import asdict, dataclass
-from pathlib import Path
 from typing import Callable, Iterable
 
 import cv2
@@ -66,9 +65,6 @@ class VerifierExamples:
     text_fraction: np.ndarray  # K: share of the region's pixels on word quads
     ignore_fraction: np.ndarray  # K: share on ### regions
     pixels: np.ndarray    # K: the region's pixel count at image size
-
-    def __len__(self) -> int:
-        return len(self.pixels)
 
     @staticmethod
     def concat(parts: list["VerifierExamples"]) -> "VerifierExamples":
