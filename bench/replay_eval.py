@@ -113,21 +113,26 @@ def _print_vs_base(rows, metric: str, digits: int, mark_better: bool = False) ->
             v = d[metric]
             tag = " WORSE" if v["hi"] < 0 else " BETTER" if mark_better and v["lo"] > 0 else ""
             parts.append(f"{m} {v['delta']:+.{digits}f} [{v['lo']:+.{digits}f}, {v['hi']:+.{digits}f}]{tag}")
+        if parts and "groups" in d[metric]:
+            parts.append(f"({d[metric]['groups']} windows)")
         print(f"    {row['budget']:>4g}%  " + "  ".join(parts))
 
 
-def _print_family(results: dict, mode: str = "full") -> None:
+def _print_family(results: dict, mode: str = "full", place_metric: str = "top1", label: str = "") -> None:
     """``mode`` vs base over every cell of the run (recording x metric x budget): how many cells
     read worse at 95 % each, how many that is by luck alone, and which survive Holm's correction.
     Cells where not one item differs (e.g. both sets recognise every query) cannot be worse and
-    are left out, so they do not dilute the correction."""
-    fams = {"place": [], "text": []}
+    are left out, so they do not dilute the correction. ``place_metric`` "top1_queries": the place
+    intervals resampled by query instead of by window (the protocol before 2026-12-23)."""
+    fams = {f"place{label}": []} if label else {"place": [], "text": []}
     for name, ev in results.items():
-        for key, metric in (("place", "top1"), ("place_verified", "top1"), ("ocr", "mean_recall")):
+        for key, metric in (("place", place_metric), ("place_verified", place_metric), ("ocr", "mean_recall")):
+            if label and key == "ocr":
+                continue
             for row in ev.get(key, {}).get("budgets", []):
                 d = row.get("vs_base", {}).get(mode, {}).get(metric)
                 if d is not None and "p_worse" in d and not (d["lo"] == d["hi"] == d["delta"] == 0.0):
-                    fams["text" if key == "ocr" else "place"].append((f"{name} {key} {row['budget']:g}%", d))
+                    fams["text" if key == "ocr" else f"place{label}"].append((f"{name} {key} {row['budget']:g}%", d))
     if not any(fams.values()):
         print(f"  {mode} vs base: no cell with a p-value (results written before p_worse existed?)")
     for fam, cells in fams.items():
@@ -149,7 +154,8 @@ def main() -> int:
     ap.add_argument("--budgets", default="100,50,20")
     ap.add_argument("--max-window", type=int, default=64)
     ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--reader", choices=READERS, help="text reader (default: ppocr where installed, else tesseract)")
+    ap.add_argument("--reader", choices=READERS + ("none",),
+                    help="text reader (default: ppocr where installed, else tesseract; none: place only)")
     ap.add_argument("--ocr-cache", default=str(REPO / "bench" / "out" / "ocr-cache.jsonl"),
                     help="words read per frame, reused across runs ('' for none)")
     ap.add_argument("--rule", choices=VISUAL_RULES, default="orb-slam2",
@@ -174,6 +180,7 @@ def main() -> int:
             merged.update(json.loads(Path(f).read_text())["results"])
         print(f"recordings: {', '.join(merged)}")
         _print_family(merged)
+        _print_family(merged, place_metric="top1_queries", label=" (resampled by query)")
         _print_targets(merged)
         return 0
     cv2.setNumThreads(1)
@@ -199,7 +206,7 @@ def main() -> int:
     reader = None
     try:
         name = args.reader or default_reader()
-        if name is not None:
+        if name not in (None, "none"):
             reader = make_reader(name, threads=args.threads)
             if args.ocr_cache:
                 reader = WordCache(args.ocr_cache, reader)
@@ -247,8 +254,11 @@ def main() -> int:
             for row in ev[key]["budgets"]:
                 print(f"    {row['budget']:>4g}% n={row['count']:>5.1f}  " + "  ".join(
                     f"{m} {row['modes'][m]['top1']:.2f}/{row['modes'][m]['top5']:.2f}" for m in modes))
-            print("  top-1 difference to base with 95 % paired-bootstrap interval (worse only when all of it < 0)")
+            print("  top-1 difference to base with 95 % paired-bootstrap interval over the base windows the queries "
+                  "lie in (worse only when all of it < 0)")
             _print_vs_base(ev[key]["budgets"], "top1", 2, mark_better=True)
+            print("  the same, resampled by query (treats the queries as independent)")
+            _print_vs_base(ev[key]["budgets"], "top1_queries", 2, mark_better=True)
         for b in budgets:
             sets = ev["sets"][f"{b:g}"]
             same = {m: len(set(sets[m]) & set(sets["base"])) for m in modes if m != "base"}
@@ -259,6 +269,7 @@ def main() -> int:
         out.write_text(json.dumps({"model": args.model, "rule": args.rule, "results": results}, indent=1))
     print("\n== the whole run, one family of comparisons per metric kind")
     _print_family(results)
+    _print_family(results, place_metric="top1_queries", label=" (resampled by query)")
     _print_targets(results)
     print(f"\nwrote {args.out}")
     return 0

@@ -142,6 +142,29 @@ def test_paired_difference_interval_separates_a_real_gap_from_luck():
     assert d["hi"] < 0 and d["lo"] <= d["delta"] <= d["hi"] and d["p_worse"] < 0.001
 
 
+def test_paired_difference_by_window_counts_windows_not_queries():
+    from edge.evaluation.place import paired_difference
+    # 93 queries in 3 windows; one moved keyframe loses 8 queries, all in one window: by query
+    # that reads as a certain loss, by window it is one observation of three.
+    base = np.ones(93, bool)
+    moved = base.copy()
+    moved[70:78] = False
+    windows = np.repeat([0, 1, 2], 31)
+    by_query = paired_difference(moved, base)
+    by_window = paired_difference(moved, base, groups=windows)
+    assert by_query["hi"] < 0 and by_query["p_worse"] < 0.025
+    assert by_window["delta"] == by_query["delta"] and by_window["groups"] == 3
+    assert by_window["hi"] >= 0 and by_window["p_worse"] > 0.025
+    # A loss spread over many windows stays a loss when resampled by window.
+    rng = np.random.default_rng(3)
+    base = rng.random(400) < 0.7
+    worse = base & (rng.random(400) < 0.6)
+    d = paired_difference(worse, base, groups=np.arange(400) // 8)
+    assert d["groups"] == 50 and d["hi"] < 0 and d["p_worse"] < 0.001
+    with pytest.raises(ValueError, match="group labels"):
+        paired_difference(worse, base, groups=[0, 1])
+
+
 def test_holm_counts_the_cells_of_a_table():
     from edge.evaluation.place import holm
     # one borderline cell among 30 is what luck gives; a clear loss survives the count
@@ -302,6 +325,10 @@ def test_folds_hold_every_frame_back_once_and_pool_the_queries():
     for row in every["place"]["budgets"] + every["place_verified"]["budgets"]:
         d = row["vs_base"]["quality"]["top1"]
         assert d["lo"] <= d["delta"] <= d["hi"] and 0.0 <= row["modes"]["base"]["top1"] <= 1.0
+        # resampled by the base windows of each fold that hold a query: the keyframes here are
+        # about as dense as the queries, so nearly every query has a window of its own
+        assert 60 <= d["groups"] <= min(every["place"]["queries"], sum(every["base_count_folds"]) + 4)
+        assert row["vs_base"]["quality"]["top1_queries"]["delta"] == d["delta"]
     assert evaluate_recording(frames, cfg, None, folds=99, **kw)["folds"] == 4  # capped at query_every
 
 

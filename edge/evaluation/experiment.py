@@ -13,7 +13,9 @@
    retrieval of the held-back queries against each keyframe set, scored with two labels
    (edge/evaluation/place.py): ``place`` counts a retrieved keyframe right when it brackets the
    query in time; ``place_verified`` when it passes a V-SLAM's geometric check against the query
-   (relocalisation), whenever it was taken.
+   (relocalisation), whenever it was taken. The paired interval against ``base`` resamples the
+   windows between base keyframes, not single queries (text pairs by window too): queries in one
+   window win or lose together, so with a few keyframes the interval stays wide, as it should.
 """
 
 from __future__ import annotations
@@ -175,6 +177,7 @@ def evaluate_recording(frames, config: SelectorConfig, segmenter, modes=("base",
     check = GeometricCheck(features_of)
     window_recall: dict = {}  # budget -> mode -> per-window recall, all phases and folds in one order
     window_hits: dict = {}  # the same for words read per keyframe
+    query_window: list = []  # per query, in pooling order: fold * 10**6 + the base window it lies in
     vocab_words = None
     for fold in range(folds):
         queries, stream_frames = _fold_split(frames, query_every, fold)
@@ -216,6 +219,10 @@ def evaluate_recording(frames, config: SelectorConfig, segmenter, modes=("base",
             vecs = {i: vocab.vector(features_of(i)[1]) for i in needed}
             qids = [q[0] for q in queries]
             qv = np.stack([vocab.vector(features_of(i)[1]) for i in qids])
+            # The window a query lies in: between which two base keyframes (the full base set, the
+            # finest split any budget has). Its hits move together, so the interval resamples them.
+            base_ids = np.asarray([ids[p] for p in sets["base_positions"]])
+            query_window += [fold * 1_000_000 + int(w) for w in np.searchsorted(base_ids, qids, side="right")]
             n_queries += len(queries)
             for label in labels:
                 same_place = check if label == "verified" else None
@@ -272,11 +279,14 @@ def evaluate_recording(frames, config: SelectorConfig, segmenter, modes=("base",
             for m in modes:
                 row["modes"][m] = {f"top{k}": float(v.mean()) for k, v in pooled[m].items()}
             if "base" in pooled:
-                # the paper's claim is "not worse than the base": paired over the same queries
+                # the paper's claim is "not worse than the base": paired over the same queries,
+                # resampled by the base window they lie in (``top1_queries``: by query, as before)
                 for m in modes:
                     if m != "base":
-                        row["vs_base"][m] = {f"top{k}": paired_difference(pooled[m][k], pooled["base"][k])
+                        row["vs_base"][m] = {f"top{k}": paired_difference(pooled[m][k], pooled["base"][k],
+                                                                          groups=query_window)
                                              for k in (1, 5)}
+                        row["vs_base"][m]["top1_queries"] = paired_difference(pooled[m][1], pooled["base"][1])
             rows.append(row)
         block = {"label": label, "modes": list(modes), "budgets": rows, "queries": n_queries, "folds": folds,
                  "vocabulary_words": vocab_words}

@@ -172,20 +172,39 @@ def retrieval_accuracy(query_frames: list[int], query_vecs: np.ndarray, db_frame
     return {f"top{k}": float(h.mean()) if len(h) else 0.0 for k, h in hits.items()}
 
 
-def paired_difference(a: np.ndarray, b: np.ndarray, boot: int = 4000, seed: int = 0) -> dict:
+def paired_difference(a: np.ndarray, b: np.ndarray, boot: int = 4000, seed: int = 0, groups=None) -> dict:
     """Mean of a − b over paired items (the same queries) with a 95 % bootstrap interval, and
     ``p_worse``: the share of bootstrap means ≥ 0, a one-sided p-value for "a is worse than b"
     (below 0.025 exactly when the whole interval is below 0).
 
     With ~100 queries one query is 1 point of accuracy: the interval says whether a gap between
-    two keyframe sets is more than the luck of which queries happen to match."""
+    two keyframe sets is more than the luck of which queries happen to match.
+
+    ``groups`` (one label per item): resample whole groups instead of items (a cluster
+    bootstrap; the statistic stays the mean over the items drawn). Queries between the same two
+    keyframes retrieve against the same one or two frames, so they win or lose together: with
+    two keyframes, 93 queries are two observations, not 93, and an item bootstrap reads one moved
+    keyframe as a certain loss. ``groups`` in the result is how many were resampled."""
     d = np.asarray(a, np.float64) - np.asarray(b, np.float64)
     if d.size == 0:
         return {"delta": 0.0, "lo": 0.0, "hi": 0.0, "p_worse": 1.0}
     rng = np.random.default_rng(seed)
-    means = d[rng.integers(0, d.size, (boot, d.size))].mean(axis=1)
+    if groups is None:
+        means = d[rng.integers(0, d.size, (boot, d.size))].mean(axis=1)
+        extra = {}
+    else:
+        labels = np.asarray(groups)
+        if labels.shape != d.shape:
+            raise ValueError(f"paired_difference: {labels.size} group labels for {d.size} items")
+        _, inverse = np.unique(labels, return_inverse=True)
+        sums = np.bincount(inverse, weights=d)
+        counts = np.bincount(inverse).astype(np.float64)
+        pick = rng.integers(0, sums.size, (boot, sums.size))
+        means = sums[pick].sum(axis=1) / counts[pick].sum(axis=1)
+        extra = {"groups": int(sums.size)}
     lo, hi = np.percentile(means, [2.5, 97.5])
-    return {"delta": float(d.mean()), "lo": float(lo), "hi": float(hi), "p_worse": float(np.mean(means >= 0))}
+    return {"delta": float(d.mean()), "lo": float(lo), "hi": float(hi), "p_worse": float(np.mean(means >= 0)),
+            **extra}
 
 
 def holm(pvalues, alpha: float = 0.025) -> list[bool]:

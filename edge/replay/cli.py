@@ -393,7 +393,7 @@ def _print_eval(ev: dict) -> None:
         for row in ev[key]["budgets"]:
             print(f"  {row['budget']:>5g}% {row['count']:>5.1f}  " + "  ".join(
                 f"{row['modes'][m]['top1']:.2f}/{row['modes'][m]['top5']:.2f}" for m in modes))
-        print(f"{label} top-1 vs base (95 % paired-bootstrap interval):")
+        print(f"{label} top-1 vs base (95 % paired-bootstrap interval, resampling the windows between base keyframes):")
         for row in ev[key]["budgets"]:
             print(f"  {row['budget']:>5g}%  " + "  ".join(
                 f"{m} {d['top1']['delta']:+.2f} [{d['top1']['lo']:+.2f}, {d['top1']['hi']:+.2f}]"
