@@ -268,7 +268,12 @@ def test_replay_eval_reads_words_at_equal_budgets(tmp_path):
     d = rows[100]["vs_base"]["quality"]["mean_recall"]
     gap = rows[100]["modes"]["quality"]["mean_recall"] - rows[100]["modes"]["base"]["mean_recall"]
     assert d["delta"] == pytest.approx(gap) and d["lo"] <= d["delta"] <= d["hi"]
-    assert "Evaluation" in (out / "report.html").read_text()
+    html = (out / "report.html").read_text()
+    assert "Evaluation" in html
+    # the place difference to base is in the report too, with how many windows it resampled
+    p = ev["place"]["budgets"][0]["vs_base"]["quality"]["top1"]
+    assert "Place: top-1 difference to base" in html and p["groups"] >= 2
+    assert f"<td>{p['delta']:+.3f} [{p['lo']:+.3f}, {p['hi']:+.3f}]" in html
 
 
 def test_realtime_paces_frames_at_the_recording_rate(tmp_path):
