@@ -306,7 +306,8 @@ def _int8_stage(opts, meta, model, raw, x_check, raw_ref, input_size, batch, fee
         # tensor: memory).
         try:
             le = layer_errors(gated.preprocessed, int8_path, calib[: min(4, len(calib))],
-                              quantized_op_types=best["qinfo"]["op_types_quantized"], excluded=best["excluded"])
+                              quantized_op_types=best["qinfo"]["op_types_quantized"],
+                              excluded=best["excluded"] + best["qinfo"]["nodes_kept_fp32_by_preset"])
         except Exception as e:  # debugging aid: never fails the export
             le = {"error": f"{type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}"}
     report["selu_mode"] = opts.selu

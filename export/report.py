@@ -81,7 +81,9 @@ def to_markdown(r: dict) -> str:
                 f"calibration {q.get('calibration_method', pr['calibration_method'])}"
                 f"{' ' + str(q['calibration_percentile']) if 'calibration_percentile' in q else ''} on "
                 f"{q['calibration_images']} images; op types quantized "
-                f"{q['op_types_quantized']}; excluded nodes {q['nodes_excluded'] or 'none'}.", ""]
+                f"{q['op_types_quantized']}; excluded nodes {q['nodes_excluded'] or 'none'}"
+                + (f"; kept FP32 by the preset (the convolution reading the input): {q['nodes_kept_fp32_by_preset']}"
+                   if q.get("nodes_kept_fp32_by_preset") else "") + ".", ""]
         sa = q.get("selu_approximation")
         if sa:
             out += [f"SELU approximation (`--selu {r.get('selu_mode', 'approx')}`): {sa['nodes']} SELU islands (DQ → Selu → Q) rewritten to "

@@ -32,6 +32,13 @@ class QuantPreset:
     # Op types left in FP32 by the quantizer (no fused INT8 kernel on the CPU EP; a QDQ pair
     # around them only adds work).
     op_types_to_exclude: tuple[str, ...] = ("ConvTranspose", "Selu")
+    # Keep the convolution that reads the graph input FP32: with 3 input channels its INT8 form
+    # pays a quantize of the frame and reorders for little arithmetic. Measured on MiniNet
+    # (mininet-relu) side by side, 2 threads: 5-7 % lower p50 and CPU at 512x256 and 256x128 on
+    # an AMD EPYC Zen 3 without VNNI, 6 % at 512x256 on an AMD EPYC with AVX-512 VNNI; the gate's
+    # sensitivity search picked that node first whenever all-INT8 failed. Not for models with
+    # SELU (MiniNet v1): the SELU after it would stay a float island.
+    input_conv_fp32: bool = False
     extra_options: dict = field(default_factory=dict)
 
     def to_dict(self) -> dict:
@@ -46,12 +53,12 @@ PRESETS: dict[str, QuantPreset] = {
     p.name: p
     for p in (
         QuantPreset("avx2", "x86 AVX2 without VNNI (e.g. NUC8/NUC10 i5): U8S8, per-channel, "
-                    "reduce_range against VPMADDUBSW saturation", reduce_range=True,
-                    extra_options=dict(_X86_EXTRA)),
+                    "reduce_range against VPMADDUBSW saturation; input conv FP32", reduce_range=True,
+                    input_conv_fp32=True, extra_options=dict(_X86_EXTRA)),
         QuantPreset("avx-vnni", "x86 AVX2 + AVX-VNNI (Alder Lake and later NUCs): U8S8, per-channel",
                     extra_options=dict(_X86_EXTRA)),
-        QuantPreset("avx512-vnni", "x86 AVX-512 VNNI (Tiger Lake, Xeon Cascade Lake+): U8S8, per-channel",
-                    extra_options=dict(_X86_EXTRA)),
+        QuantPreset("avx512-vnni", "x86 AVX-512 VNNI (Tiger Lake, Xeon Cascade Lake+): U8S8, per-channel; "
+                    "input conv FP32", input_conv_fp32=True, extra_options=dict(_X86_EXTRA)),
         QuantPreset("amx", "x86 with AMX (Sapphire Rapids+): U8S8, per-channel",
                     extra_options=dict(_X86_EXTRA)),
         QuantPreset("neon", "ARM64 NEON (Raspberry Pi 4/5 class): S8S8 QDQ, per-channel, as ORT "

@@ -17,7 +17,7 @@ from quantize.calibration import ArrayReader
 from quantize.ops import op_types
 from quantize.presets import QuantPreset
 
-__all__ = ["QuantizationError", "INT8_OP_TYPES", "CALIBRATION_METHODS", "calibration_options",
+__all__ = ["QuantizationError", "INT8_OP_TYPES", "CALIBRATION_METHODS", "calibration_options", "input_convs",
            "preprocess_for_quantization", "quantize_model"]
 
 # The op types quantize_static is given (quantize.ops: the ones the CPU EP runs on 8-bit data).
@@ -70,6 +70,12 @@ def calibration_options(method: str, percentile: float, activation_symmetric: bo
     return opts
 
 
+def input_convs(model: onnx.ModelProto) -> list[str]:
+    """Names of the Conv nodes that read a graph input directly (the first convolution)."""
+    inputs = {i.name for i in model.graph.input} - {t.name for t in model.graph.initializer}
+    return [n.name for n in model.graph.node if n.op_type == "Conv" and n.input and n.input[0] in inputs]
+
+
 def quantize_model(fp32_path: str | Path, out_path: str | Path, calibration_inputs, preset: QuantPreset,
                    nodes_to_exclude: list[str] | None = None, input_name: str = "input",
                    preprocessed: str | Path | None = None, calibration_method: str | None = None,
@@ -98,6 +104,9 @@ def quantize_model(fp32_path: str | Path, out_path: str | Path, calibration_inpu
         preprocess_for_quantization(fp32_path, pre)
         model = onnx.load(str(pre))
         present = {n.op_type for n in model.graph.node}
+        # not with SELU: the SELU after an FP32 input conv would stay a float island (no INT8 SELU)
+        by_preset = input_convs(model) if preset.input_conv_fp32 and "Selu" not in present else []
+        exclude = list(dict.fromkeys([*(nodes_to_exclude or []), *by_preset]))
         ops = sorted((present & set(INT8_OP_TYPES)) - set(preset.op_types_to_exclude))
         qtype = {"uint8": QuantType.QUInt8, "int8": QuantType.QInt8}
         method = {"minmax": CalibrationMethod.MinMax, "percentile": CalibrationMethod.Percentile,
@@ -107,7 +116,7 @@ def quantize_model(fp32_path: str | Path, out_path: str | Path, calibration_inpu
                 str(pre), str(out_path), None if cached else ArrayReader(list(calibration_inputs), input_name),
                 quant_format=QuantFormat.QDQ, op_types_to_quantize=ops, per_channel=preset.per_channel,
                 reduce_range=preset.reduce_range, activation_type=qtype[preset.activation_type],
-                weight_type=qtype[preset.weight_type], nodes_to_exclude=list(nodes_to_exclude or []),
+                weight_type=qtype[preset.weight_type], nodes_to_exclude=exclude,
                 calibrate_method=method, extra_options={**preset.extra_options, **calib_opts},
                 calibration_cache_path=str(calibration_cache) if calibration_cache is not None else None,
             )
@@ -117,5 +126,6 @@ def quantize_model(fp32_path: str | Path, out_path: str | Path, calibration_inpu
     finally:
         tmpdir.cleanup()
     return {"preset": preset.to_dict(), "op_types_quantized": ops, "nodes_excluded": list(nodes_to_exclude or []),
+            "nodes_kept_fp32_by_preset": by_preset,
             "calibration_images": len(calibration_inputs), "calibration_method": method_name,
             **({"calibration_percentile": pct} if method_name == "percentile" else {})}

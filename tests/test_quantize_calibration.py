@@ -82,11 +82,44 @@ def test_percentile_clips_a_rare_peak_that_minmax_keeps(tmp_path):
 
 
 def test_cached_ranges_requantize_without_inputs(tmp_path):
+    # avx-vnni: the model's one conv reads the input, which the avx2 preset would keep FP32
     src = _tiny_conv_model(tmp_path / "m.onnx")
     cache = tmp_path / "ranges.json"
-    first = quantize_model(src, tmp_path / "a.onnx", _inputs(8, 3.0), get_preset("avx2"), calibration_cache=cache)
+    first = quantize_model(src, tmp_path / "a.onnx", _inputs(8, 3.0), get_preset("avx-vnni"), calibration_cache=cache)
     assert cache.is_file() and first["calibration_method"] == "minmax"
-    quantize_model(src, tmp_path / "b.onnx", [], get_preset("avx2"), calibration_cache=cache)
+    quantize_model(src, tmp_path / "b.onnx", [], get_preset("avx-vnni"), calibration_cache=cache)
     assert _input_scale(tmp_path / "b.onnx") == _input_scale(tmp_path / "a.onnx")
     with pytest.raises(QuantizationError, match="no calibration inputs"):
-        quantize_model(src, tmp_path / "c.onnx", [], get_preset("avx2"))
+        quantize_model(src, tmp_path / "c.onnx", [], get_preset("avx-vnni"))
+
+
+def test_avx2_preset_keeps_the_input_conv_fp32_and_quantizes_the_next(tmp_path):
+    w = numpy_helper.from_array(np.array([[[[1.0]], [[0.5]]], [[[-0.25]], [[1.0]]]], dtype=np.float32), "w")
+    w2 = numpy_helper.from_array(np.array([[[[0.5]], [[-1.0]]], [[[1.0]], [[0.25]]]], dtype=np.float32), "w2")
+    def save(act, name):
+        g = helper.make_graph([helper.make_node("Conv", ["input", "w"], ["mid"], name="first"),
+                               helper.make_node(act, ["mid"], ["act"], name="act"),
+                               helper.make_node("Conv", ["act", "w2"], ["output"], name="second")], "two",
+                              [helper.make_tensor_value_info("input", TensorProto.FLOAT, [1, 2, 4, 4])],
+                              [helper.make_tensor_value_info("output", TensorProto.FLOAT, [1, 2, 4, 4])], [w, w2])
+        m = helper.make_model(g, opset_imports=[helper.make_opsetid("", 18)])
+        m.ir_version = 10
+        onnx.save(m, str(tmp_path / name))
+        return tmp_path / name
+
+    src = save("Relu", "two.onnx")
+
+    def quantized_weights(path):  # the float weights that reach a conv through a DequantizeLinear
+        q = onnx.load(str(path))
+        dq_of = {n.output[0]: n.input[0] for n in q.graph.node if n.op_type == "DequantizeLinear"}
+        return {n.name: n.input[1] in dq_of for n in q.graph.node if n.op_type == "Conv"}
+
+    info = quantize_model(src, tmp_path / "avx2.onnx", _inputs(4, 1.0), get_preset("avx2"))
+    assert info["nodes_kept_fp32_by_preset"] == ["first"] and info["nodes_excluded"] == []
+    assert quantized_weights(tmp_path / "avx2.onnx") == {"first": False, "second": True}
+    info = quantize_model(src, tmp_path / "vnni.onnx", _inputs(4, 1.0), get_preset("avx-vnni"))
+    assert info["nodes_kept_fp32_by_preset"] == []
+    assert quantized_weights(tmp_path / "vnni.onnx") == {"first": True, "second": True}
+    # with SELU after it (MiniNet v1) the input conv stays INT8: FP32 would leave the SELU a float island
+    info = quantize_model(save("Selu", "selu.onnx"), tmp_path / "selu.q.onnx", _inputs(4, 1.0), get_preset("avx2"))
+    assert info["nodes_kept_fp32_by_preset"] == []
