@@ -235,7 +235,7 @@ def test_verified_label_credits_a_keyframe_of_the_same_place_whenever_it_was_tak
 
 @pytest.mark.slow
 @pytest.mark.skipif(shutil.which("tesseract") is None, reason="tesseract-ocr not installed")
-def test_replay_eval_reads_words_at_equal_budgets(tmp_path):
+def test_replay_eval_reads_words_at_equal_budgets(tmp_path, capsys):
     """A sign that is sharp in a few frames and blurred in the rest: quality selection reads it more."""
     data = tmp_path / "frames"
     data.mkdir()
@@ -274,6 +274,9 @@ def test_replay_eval_reads_words_at_equal_budgets(tmp_path):
     p = ev["place"]["budgets"][0]["vs_base"]["quality"]["top1"]
     assert "Place: top-1 difference to base" in html and p["groups"] >= 2
     assert f"<td>{p['delta']:+.3f} [{p['lo']:+.3f}, {p['hi']:+.3f}]" in html
+    printed = capsys.readouterr().out
+    assert f"quality {p['delta']:+.2f} [{p['lo']:+.2f}, {p['hi']:+.2f}]" in printed
+    assert f"({p['groups']} windows)" in printed
 
 
 def test_realtime_paces_frames_at_the_recording_rate(tmp_path):
