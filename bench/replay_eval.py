@@ -105,7 +105,7 @@ def load(name: str):
     return frames, words, None, rec.fps, q_every, path.name
 
 
-def _print_vs_base(rows, metric: str, digits: int, mark_better: bool = False) -> None:
+def _print_vs_base(rows, metric: str, digits: int, mark_better: bool = False, windows: bool = False) -> None:
     """One line per budget: each mode's difference to base on ``metric`` with its interval."""
     for row in rows:
         parts = []
@@ -113,8 +113,8 @@ def _print_vs_base(rows, metric: str, digits: int, mark_better: bool = False) ->
             v = d[metric]
             tag = " WORSE" if v["hi"] < 0 else " BETTER" if mark_better and v["lo"] > 0 else ""
             parts.append(f"{m} {v['delta']:+.{digits}f} [{v['lo']:+.{digits}f}, {v['hi']:+.{digits}f}]{tag}")
-        if parts and "groups" in d[metric]:
-            parts.append(f"({d[metric]['groups']} windows)")
+        if parts and windows and row.get("windows"):
+            parts.append(f"({row['windows']} windows)")
         print(f"    {row['budget']:>4g}%  " + "  ".join(parts))
 
 
@@ -256,7 +256,7 @@ def main() -> int:
                     f"{m} {row['modes'][m]['top1']:.2f}/{row['modes'][m]['top5']:.2f}" for m in modes))
             print("  top-1 difference to base with 95 % paired-bootstrap interval over the base windows the queries "
                   "lie in (worse only when all of it < 0)")
-            _print_vs_base(ev[key]["budgets"], "top1", 2, mark_better=True)
+            _print_vs_base(ev[key]["budgets"], "top1", 2, mark_better=True, windows=True)
             print("  the same, resampled by query (treats the queries as independent)")
             _print_vs_base(ev[key]["budgets"], "top1_queries", 2, mark_better=True)
         for b in budgets:

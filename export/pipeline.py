@@ -306,8 +306,7 @@ def _int8_stage(opts, meta, model, raw, x_check, raw_ref, input_size, batch, fee
         # tensor: memory).
         try:
             le = layer_errors(gated.preprocessed, int8_path, calib[: min(4, len(calib))],
-                              quantized_op_types=best["qinfo"]["op_types_quantized"],
-                              excluded=best["excluded"] + best["qinfo"]["nodes_kept_fp32_by_preset"])
+                              quantized_op_types=best["qinfo"]["op_types_quantized"], excluded=best["qinfo"]["nodes_fp32"])
         except Exception as e:  # debugging aid: never fails the export
             le = {"error": f"{type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}"}
     report["selu_mode"] = opts.selu

@@ -151,9 +151,9 @@ def quantize_gated(source: Path, workdir: Path, calib: list, preset: QuantPreset
                 "(each kept FP32 alone, on calibration images)")
             step = max(1, len(calib) // 4)
             sensitivity = node_sensitivity(pre, out_k, calib[::step][:4], qinfo["op_types_quantized"],
-                                           excluded=excluded + qinfo["nodes_kept_fp32_by_preset"])
+                                           excluded=qinfo["nodes_fp32"])
             ranked = [r for r in sensitivity["ranking"] if r["gain_db"] > 0]
-        pick = next((r for r in ranked if r["node"] not in excluded + qinfo["nodes_kept_fp32_by_preset"]), None)
+        pick = next((r for r in ranked if r["node"] not in qinfo["nodes_fp32"]), None)
         if pick is None:
             break
         att["next"] = pick

@@ -126,6 +126,6 @@ def quantize_model(fp32_path: str | Path, out_path: str | Path, calibration_inpu
     finally:
         tmpdir.cleanup()
     return {"preset": preset.to_dict(), "op_types_quantized": ops, "nodes_excluded": list(nodes_to_exclude or []),
-            "nodes_kept_fp32_by_preset": by_preset,
+            "nodes_kept_fp32_by_preset": by_preset, "nodes_fp32": exclude,
             "calibration_images": len(calibration_inputs), "calibration_method": method_name,
             **({"calibration_percentile": pct} if method_name == "percentile" else {})}

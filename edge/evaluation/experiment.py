@@ -273,7 +273,8 @@ def evaluate_recording(frames, config: SelectorConfig, segmenter, modes=("base",
             continue
         rows = []
         for b in budgets:
-            row = {"budget": b, "count": count(b), "phases": n_phases(b), "modes": {}, "vs_base": {}}
+            row = {"budget": b, "count": count(b), "phases": n_phases(b), "modes": {}, "vs_base": {},
+                   "windows": len(set(query_window))}  # the units the place intervals resample
             pooled = {m: {k: np.concatenate([fh[_key(b)][m][k] for fh in fold_hits[label]]) for k in (1, 5)}
                       for m in modes}
             for m in modes:

@@ -395,11 +395,10 @@ def _print_eval(ev: dict) -> None:
                 f"{row['modes'][m]['top1']:.2f}/{row['modes'][m]['top5']:.2f}" for m in modes))
         print(f"{label} top-1 vs base (95 % paired-bootstrap interval, resampling the windows between base keyframes):")
         for row in ev[key]["budgets"]:
-            groups = next(iter(row.get("vs_base", {}).values()), {}).get("top1", {}).get("groups")
             print(f"  {row['budget']:>5g}%  " + "  ".join(
                 f"{m} {d['top1']['delta']:+.2f} [{d['top1']['lo']:+.2f}, {d['top1']['hi']:+.2f}]"
                 + (" worse" if d["top1"]["hi"] < 0 else "") for m, d in row.get("vs_base", {}).items())
-                + (f"  ({groups} windows)" if groups else ""))
+                + (f"  ({row['windows']} windows)" if row.get("windows") else ""))
 
 
 if __name__ == "__main__":

@@ -281,6 +281,14 @@ table{{border-collapse:collapse}} .card{{border:1px solid #dee2e6;border-radius:
     path.write_text(page)
 
 
+def _difference_cell(d: dict | None) -> str:
+    """One table cell: a difference to base with its 95 % interval, marked where it excludes 0."""
+    if d is None:
+        return "<td></td>"
+    tag = " (worse)" if d["hi"] < 0 else " (better)" if d["lo"] > 0 else ""
+    return f"<td>{d['delta']:+.3f} [{d['lo']:+.3f}, {d['hi']:+.3f}]{tag}</td>"
+
+
 def _eval_tables(ev: dict) -> str:
     out = []
     if "ocr" in ev:
@@ -323,15 +331,10 @@ def _eval_tables(ev: dict) -> str:
                    f"<table>{head}{body}</table>")
         others = [m for m in pl["modes"] if m != "base"]
         if any(b.get("vs_base") for b in pl["budgets"]):
-            def cell(d):
-                if d is None:
-                    return "<td></td>"
-                tag = " (worse)" if d["hi"] < 0 else " (better)" if d["lo"] > 0 else ""
-                return f"<td>{d['delta']:+.3f} [{d['lo']:+.3f}, {d['hi']:+.3f}]{tag}</td>"
             vhead = "<tr><th>budget</th><th>windows</th>" + "".join(f"<th>{m} − base</th>" for m in others) + "</tr>"
             vbody = "".join(
-                f"<tr><td>{b['budget']}%</td><td>{next(iter(b['vs_base'].values()))['top1'].get('groups', '')}</td>"
-                + "".join(cell(b["vs_base"].get(m, {}).get("top1")) for m in others) + "</tr>"
+                f"<tr><td>{b['budget']}%</td><td>{b.get('windows', '')}</td>"
+                + "".join(_difference_cell(b["vs_base"].get(m, {}).get("top1")) for m in others) + "</tr>"
                 for b in pl["budgets"] if b.get("vs_base"))
             # queries between the same two base keyframes win or lose together: resampled by window
             out.append(f"<h3>Place: top-1 difference to base (95 % bootstrap interval over the windows between "
