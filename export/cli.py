@@ -21,7 +21,8 @@ PROG = "edge-export"
 TRAIN_EXTRA = ("torch", "onnx", "onnxscript")
 
 
-def _size(text: str) -> tuple[int, int]:
+def size_arg(text: str) -> tuple[int, int]:
+    """argparse type for ``WxH`` (e.g. 512x256)."""
     try:
         w, h = text.lower().split("x")
         return int(w), int(h)
@@ -59,7 +60,7 @@ def build_parser() -> cli.Parser:
                    help="accuracy gate: largest allowed FP32->INT8 text IoU drop in points, applied to the upper end "
                         "of its 95 %% paired bootstrap interval over the --val images (default 1.0)")
     p.add_argument("--batch", default="1", help="static batch size, or 'dynamic' (default 1)")
-    p.add_argument("--input-size", type=_size, metavar="WxH", help="input size, default: the checkpoint's training size")
+    p.add_argument("--input-size", type=size_arg, metavar="WxH", help="input size, default: the checkpoint's training size")
     p.add_argument("--val", type=Path, help="ICDAR-2015-layout folder (images/, gt/) for the INT8 accuracy gate "
                                             "(without it the gate does not run and the report says so)")
     p.add_argument("--val-ids", default=None,

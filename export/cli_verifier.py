@@ -14,6 +14,7 @@ import sys
 from pathlib import Path
 
 from edge import cli
+from export.cli import size_arg
 
 PROG = "edge-train-verifier"
 
@@ -32,6 +33,11 @@ def build_parser() -> cli.Parser:
                     help="regions are where the model's text logit is above this (below 0: more candidates, "
                          "for the verifier to sort out)")
     ap.add_argument("--width", type=int, default=8, help="channels of the first conv block (doubling twice after)")
+    ap.add_argument("--views", type=int, default=0,
+                    help="also learn from this many random views of each training image (zoomed crop, exposure, "
+                         "blur, JPEG), on which the model makes other regions")
+    ap.add_argument("--crop", type=size_arg, default="96x32", metavar="WxH",
+                    help="size of the grey crop (and logit crop) the verifier looks at, per region")
     ap.add_argument("--seed", type=int, default=0, help="torch seed: the same seed and data give the same weights")
     ap.add_argument("--threads", type=int, default=2, help="torch CPU threads")
     cli.add_json(ap, "the training summary")
@@ -66,6 +72,11 @@ def main(argv: list[str] | None = None) -> int:
                 labels.append(f"{folder}:{ids or 'all'}")
             if min(args.epochs, args.threads, args.width) < 1 or not 0.0 < args.threshold < 1.0:
                 raise ValueError("--epochs, --threads and --width must be >= 1 and --threshold in (0, 1)")
+            if args.views < 0:
+                raise ValueError("--views must be >= 0")
+            crop_w, crop_h = args.crop
+            if min(crop_w, crop_h) < 8:
+                raise ValueError("--crop must be at least 8x8 (the network halves it three times)")
         except ValueError as e:
             raise cli.UsageError(str(e)) from None
 
@@ -81,13 +92,14 @@ def main(argv: list[str] | None = None) -> int:
             predictor = load_predictor(str(model), threads=args.threads)
         except (ValueError, TypeError, RuntimeError) as e:
             raise cli.UsageError(str(e)) from None
-        spec, recipe = CropSpec(), VerifierRecipe(epochs=args.epochs, threshold=args.threshold, seed=args.seed,
+        spec, recipe = CropSpec(crop_w, crop_h), VerifierRecipe(epochs=args.epochs, threshold=args.threshold, seed=args.seed,
                                                  width=args.width)
         with cli.Progress(PROG, enabled=args.verbosity >= 0, unit="images") as bar:
             bar.stage("collecting regions")
             try:
                 examples = collect_examples(predictor.logit_map, folders, spec, args.map_threshold,
-                                            progress=lambda i, n: bar.update(i, n))
+                                            progress=lambda i, n: bar.update(i, n), views=args.views,
+                                            seed=args.seed)
             except (ValueError, TypeError) as e:
                 raise cli.UsageError(str(e)) from None
             bar.stage("training")

@@ -25,7 +25,7 @@ from torch.nn import functional as F
 from edge.text_verifier import FEATURES, CropSpec, find_regions, region_inputs
 from mininet.data.icdar2015 import IGNORE_INDEX, IcdarFolder
 
-__all__ = ["TextVerifierNet", "VerifierExamples", "collect_examples", "VerifierRecipe", "train_verifier"]
+__all__ = ["TextVerifierNet", "VerifierExamples", "random_view", "collect_examples", "VerifierRecipe", "train_verifier"]
 
 
 class TextVerifierNet(nn.Module):
@@ -83,23 +83,51 @@ def _region_labels(target: np.ndarray, labels: np.ndarray, count: int) -> tuple[
     return (text / safe)[1:], (ign / safe)[1:], pixels[1:]
 
 
+def random_view(image: np.ndarray, target: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """The labelled image as a camera might have seen it instead: a crop zoomed back to the same
+    size (1–1.8×, so words meet the model at other scales), exposure changed, sometimes blurred or
+    JPEG-compressed. The word map is cropped with it (nearest), so the labels stay exact.
+
+    Why: the model's regions on a view differ from those on the image itself (other splits,
+    other false alarms), which gives the verifier new examples from the same labelled images."""
+    h, w = image.shape[:2]
+    zoom = rng.uniform(1.0, 1.8)
+    cw, ch = max(8, int(round(w / zoom))), max(8, int(round(h / zoom)))
+    x0, y0 = int(rng.integers(0, w - cw + 1)), int(rng.integers(0, h - ch + 1))
+    view = cv2.resize(image[y0:y0 + ch, x0:x0 + cw], (w, h), interpolation=cv2.INTER_LINEAR)
+    labels = cv2.resize(target[y0:y0 + ch, x0:x0 + cw], (w, h), interpolation=cv2.INTER_NEAREST)
+    gain, offset = rng.uniform(0.6, 1.4), rng.uniform(-30.0, 30.0)
+    view = np.clip(view.astype(np.float32) * gain + offset, 0, 255).astype(np.uint8)
+    if rng.random() < 0.3:
+        view = cv2.GaussianBlur(view, (0, 0), rng.uniform(0.5, 1.5))
+    if rng.random() < 0.3:
+        ok, buf = cv2.imencode(".jpg", view, [cv2.IMWRITE_JPEG_QUALITY, int(rng.integers(30, 91))])
+        view = cv2.imdecode(buf, cv2.IMREAD_COLOR) if ok else view
+    return view, labels
+
+
 def collect_examples(logit_map: Callable[[np.ndarray], np.ndarray], folders: Iterable[tuple[str, set[int] | None]],
                      spec: CropSpec = CropSpec(), map_threshold: float = 0.0,
-                     progress: Callable[[int, int], None] | None = None) -> VerifierExamples:
+                     progress: Callable[[int, int], None] | None = None, views: int = 0,
+                     seed: int = 0) -> VerifierExamples:
     """Regions of ``logit_map(image)`` (the model's binary logit at its input size) on the labelled
-    ICDAR folders ``[(folder, ids), ...]``."""
+    ICDAR folders ``[(folder, ids), ...]``; with ``views`` > 0, also on that many ``random_view``\ s
+    of each image (drawn from ``seed``: the same seed gives the same views)."""
     datasets = [IcdarFolder(folder, ids) for folder, ids in folders]
     total, done = sum(len(d) for d in datasets), 0
+    rng = np.random.default_rng(seed)
     parts = []
     for data in datasets:
         for k in range(len(data)):
-            image, target = data[k]
-            lm = logit_map(image)
-            regions = find_regions(lm, map_threshold)
-            if regions.count:
-                crops, feats = region_inputs(image, lm, regions, spec)
-                text, ign, pixels = _region_labels(target, regions.labels, regions.count)
-                parts.append(VerifierExamples(crops.astype(np.float16), feats, text, ign, pixels))
+            original, original_target = data[k]
+            for v in range(1 + views):
+                image, target = (original, original_target) if v == 0 else random_view(original, original_target, rng)
+                lm = logit_map(image)
+                regions = find_regions(lm, map_threshold)
+                if regions.count:
+                    crops, feats = region_inputs(image, lm, regions, spec)
+                    text, ign, pixels = _region_labels(target, regions.labels, regions.count)
+                    parts.append(VerifierExamples(crops.astype(np.float16), feats, text, ign, pixels))
             done += 1
             if progress:
                 progress(done, total)

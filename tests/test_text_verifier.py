@@ -209,3 +209,53 @@ def test_cli_errors_are_one_line(tmp_path, capsys):
     assert "text verifier not found" in capsys.readouterr().err
     assert eval_main(["ppocr-det", str(folder), "--verifier", str(make_max_logit_verifier(tmp_path / "v.onnx"))]) == 2
     assert "not to the peer" in capsys.readouterr().err
+
+
+def test_random_views_keep_labels_on_their_pixels():
+    pytest.importorskip("torch")
+    from mininet.verifier import random_view
+
+    target = np.zeros((180, 320), np.uint8)
+    target[20:60, 30:200] = 1
+    target[100:150, 220:300] = 255          # don't care stays don't care
+    image = np.where(target[..., None] == 1, 230, 40).astype(np.uint8).repeat(3, 2)
+    rng = np.random.default_rng(3)
+    zoomed = 0
+    for _ in range(12):
+        view, labels = random_view(image, target, rng)
+        assert view.shape == image.shape and labels.shape == target.shape and view.dtype == np.uint8
+        assert set(np.unique(labels)) <= {0, 1, 255}
+        # the bright bar is where the labels say, whatever the zoom, exposure, blur or JPEG
+        grey = view[..., 1].astype(np.float32)
+        word, rest = grey[labels == 1], grey[labels == 0]
+        if word.size and rest.size:
+            assert np.median(word) > np.median(rest) + 40
+        zoomed += (labels == 1).sum() > (target == 1).sum() * 1.2
+    assert zoomed >= 3  # the views zoom, so words meet the model at other scales
+    a = random_view(image, target, np.random.default_rng(5))
+    b = random_view(image, target, np.random.default_rng(5))
+    assert all(np.array_equal(x, y) for x, y in zip(a, b))
+
+
+def test_views_and_crop_size_reach_the_exported_verifier(tmp_path, capsys):
+    pytest.importorskip("torch")
+    from export.cli_verifier import main as train_main
+
+    model = make_red_text_model(tmp_path / "red.onnx", 128, 64)
+    train = make_red_word_folder(tmp_path / "train", 4, seed=0)
+    out = tmp_path / "v.onnx"
+    assert train_main([str(model), "--data", str(train), "-o", str(out), "--epochs", "1", "--threads", "1",
+                       "--views", "2", "--crop", "48x16", "--json", "-q"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["regions"] > 4 * 6  # the views add regions of their own
+    v = TextVerifier(out)
+    assert v.spec == CropSpec(48, 16) and v.session.get_inputs()[0].shape[2:] == [16, 48]
+    for bad, match in ((["--crop", "4x4"], "at least 8x8"), (["--crop", "wide"], "WxH"),
+                       (["--views", "-1"], "--views")):
+        try:
+            code = train_main([str(model), "--data", str(train), "-o", str(out), *bad])
+        except SystemExit as e:  # argparse's own usage error
+            code = e.code
+        err = capsys.readouterr().err
+        assert code == 2
+        assert match in err and err.count("\n") <= 1
