@@ -13,6 +13,7 @@ onnxruntime 1.4.4, the [eval] extra), all fed the same input size:
     python bench/peers.py --fp32 build/export/model.onnx --int8 build/export/model.int8.onnx \
         [--data ../shared/data] [--input-size 512x256] [--rounds 8] [--json out.json] \
         [--also LABEL=PATH ...] [--verifier models/mininet-text/text-verifier.onnx]
+        [--also-verifier LABEL=PATH ...]
 
 ``--also`` times more ONNX models in the same interleaved rounds (latency only), e.g. the previous
 release's INT8 beside a new export, so a change is measured against the peer in one run.
@@ -21,7 +22,9 @@ release's INT8 beside a new export, so a change is measured against the peer in 
 to the accuracy table, and an end-to-end table: per real image (the scored sets' images), the
 whole path from the BGR frame to the text mask, interleaved per image: MiniNet INT8 alone, INT8 +
 verifier, and the peer with its own DB box post-processing. There the verifier's cost depends on
-how many regions each image has, so a random input would not do.
+how many regions each image has, so a random input would not do. ``--also-verifier LABEL=V2``
+adds INT8 + V2 to both tables (scored, and timed end to end in the same interleaved rounds), so a
+new verifier is measured against the shipped one in one run.
 
 The host line says what the figures hold for (CPU model, ISA tier, VNNI or not).
 """
@@ -87,15 +90,24 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--e2e-rounds", type=int, default=3, help="rounds over the images for the end-to-end table")
     ap.add_argument("--also", action="append", default=[], metavar="LABEL=PATH",
                     help="another ONNX model timed in the same rounds, latency only (repeatable)")
+    ap.add_argument("--also-verifier", action="append", default=[], metavar="LABEL=PATH",
+                    help="another text verifier on the INT8 model, scored and timed end to end beside "
+                         "--verifier's (repeatable)")
     args = ap.parse_args(argv)
     also: dict[str, Path] = {}
-    for spec in args.also:
-        label, sep, path = spec.partition("=")
-        if not sep or not label.strip() or not path:
-            print(f"peers: error: --also wants LABEL=PATH, got {spec!r}", file=sys.stderr)
-            return 2
-        also[label.strip()] = Path(path)
-    for p in (args.fp32, args.int8, *also.values(), *([args.verifier] if args.verifier else [])):
+    also_verifiers: dict[str, Path] = {}
+    for option, table, specs in (("--also", also, args.also), ("--also-verifier", also_verifiers, args.also_verifier)):
+        for spec in specs:
+            label, sep, path = spec.partition("=")
+            if not sep or not label.strip() or not path:
+                print(f"peers: error: {option} wants LABEL=PATH, got {spec!r}", file=sys.stderr)
+                return 2
+            table[label.strip()] = Path(path)
+    if also_verifiers and not args.verifier:
+        print("peers: error: --also-verifier needs --verifier (the one it is compared with)", file=sys.stderr)
+        return 2
+    for p in (args.fp32, args.int8, *also.values(), *([args.verifier] if args.verifier else []),
+              *also_verifiers.values()):
         if not p.is_file():
             print(f"peers: error: model not found: {p}", file=sys.stderr)
             return 2
@@ -122,6 +134,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.verifier:
         verified = {"fp32 + verifier": load_predictor(str(args.fp32), size, args.threads, verifier=args.verifier),
                     "int8 + verifier": load_predictor(str(args.int8), size, args.threads, verifier=args.verifier)}
+        verified.update({f"int8 + {label}": load_predictor(str(args.int8), size, args.threads, verifier=path)
+                         for label, path in also_verifiers.items()})
         models.update(verified)
     accuracy: dict = {}
     images: list[np.ndarray] = []
@@ -156,9 +170,15 @@ def main(argv: list[str] | None = None) -> int:
            for label in also},
     }
     if verified and images:
-        out["end_to_end"] = end_to_end(images, args.e2e_rounds, {"mininet int8": load_predictor(str(args.int8), size, args.threads),
-                                                "int8 + verifier": verified["int8 + verifier"], "ppocr-det fp32": peer})
+        pipelines = {"mininet int8": load_predictor(str(args.int8), size, args.threads),
+                     **{k: v for k, v in verified.items() if k.startswith("int8 + ")}, "ppocr-det fp32": peer}
+        out["end_to_end"] = end_to_end(images, args.e2e_rounds, pipelines)
         e = out["end_to_end"]
+        for label in also_verifiers:
+            out["ratios"][f"end_to_end_{label}_p50_over_verifier_p50"] = round(
+                e[f"int8 + {label}"]["p50_ms"] / e["int8 + verifier"]["p50_ms"], 3)
+            out["ratios"][f"end_to_end_{label}_cpu_over_verifier_cpu"] = round(
+                e[f"int8 + {label}"]["cpu_ms_per_image"] / e["int8 + verifier"]["cpu_ms_per_image"], 3)
         out["ratios"]["end_to_end_peer_p50_over_int8_verifier_p50"] = round(
             e["ppocr-det fp32"]["p50_ms"] / e["int8 + verifier"]["p50_ms"], 3)
         out["ratios"]["end_to_end_peer_cpu_over_int8_verifier_cpu"] = round(

@@ -103,6 +103,7 @@ def main(argv: list[str] | None = None) -> int:
             except (ValueError, TypeError) as e:
                 raise cli.UsageError(str(e)) from None
             bar.stage("training")
+            bar.unit = "epochs"
             net, summary = train_verifier(examples, recipe, progress=lambda i, n: bar.update(i, n))
         summary.update({"model": str(model), "model_sha256": _sha256(model), "data": labels})
         try:
