@@ -33,7 +33,7 @@ def build_parser() -> cli.Parser:
                     help="regions are where the model's text logit is above this (below 0: more candidates, "
                          "for the verifier to sort out)")
     ap.add_argument("--width", type=int, default=8, help="channels of the first conv block (doubling twice after)")
-    ap.add_argument("--views", type=int, default=0,
+    ap.add_argument("--views", type=int, default=4,
                     help="also learn from this many random views of each training image (zoomed crop, exposure, "
                          "blur, JPEG), on which the model makes other regions")
     ap.add_argument("--crop", type=size_arg, default="96x32", metavar="WxH",
@@ -105,10 +105,11 @@ def main(argv: list[str] | None = None) -> int:
             bar.stage("training")
             bar.unit = "epochs"
             net, summary = train_verifier(examples, recipe, progress=lambda i, n: bar.update(i, n))
-        summary.update({"model": str(model), "model_sha256": _sha256(model), "data": labels})
+        summary.update({"model": str(model), "model_sha256": _sha256(model), "data": labels, "views": args.views})
         try:
             out = export_verifier(net, args.out, spec, recipe,
-                                  extra={"model_sha256": summary["model_sha256"], "data": summary["data"]},
+                                  extra={"model_sha256": summary["model_sha256"], "data": summary["data"],
+                                         "views": args.views},
                                   map_threshold=args.map_threshold)
         except OSError as e:
             raise cli.RuntimeFailure(f"cannot write {args.out}: {e.strerror or e}") from None

@@ -161,7 +161,7 @@ def test_trained_verifier_removes_clutter_and_raises_iou(tmp_path, capsys):
     val = make_red_word_folder(tmp_path / "val", 6, seed=1)
     out = tmp_path / "verifier.onnx"
     assert train_main([str(model), "--data", f"{train}:1-24", "-o", str(out), "--epochs", "25",
-                       "--threads", "1", "--json", "-q"]) == 0
+                       "--threads", "1", "--views", "0", "--json", "-q"]) == 0
     summary = json.loads(capsys.readouterr().out)
     assert summary["regions"] == 24 * 6 and summary["text_regions"] == 24 * 3
     meta = json.loads(TextVerifier(out).session.get_modelmeta().custom_metadata_map[META_VERIFIER])
@@ -249,6 +249,7 @@ def test_views_and_crop_size_reach_the_exported_verifier(tmp_path, capsys):
     summary = json.loads(capsys.readouterr().out)
     assert summary["regions"] > 4 * 6  # the views add regions of their own
     v = TextVerifier(out)
+    assert json.loads(v.session.get_modelmeta().custom_metadata_map[META_VERIFIER])["views"] == 2
     assert v.spec == CropSpec(48, 16) and v.session.get_inputs()[0].shape[2:] == [16, 48]
     for bad, match in ((["--crop", "4x4"], "at least 8x8"), (["--crop", "wide"], "WxH"),
                        (["--views", "-1"], "--views")):
