@@ -92,8 +92,8 @@ def main(argv: list[str] | None = None) -> int:
             predictor = load_predictor(str(model), threads=args.threads)
         except (ValueError, TypeError, RuntimeError) as e:
             raise cli.UsageError(str(e)) from None
-        spec, recipe = CropSpec(crop_w, crop_h), VerifierRecipe(epochs=args.epochs, threshold=args.threshold, seed=args.seed,
-                                                 width=args.width)
+        spec = CropSpec(crop_w, crop_h)
+        recipe = VerifierRecipe(epochs=args.epochs, threshold=args.threshold, seed=args.seed, width=args.width)
         with cli.Progress(PROG, enabled=args.verbosity >= 0, unit="images") as bar:
             bar.stage("collecting regions")
             try:

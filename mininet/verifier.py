@@ -111,8 +111,8 @@ def collect_examples(logit_map: Callable[[np.ndarray], np.ndarray], folders: Ite
                      progress: Callable[[int, int], None] | None = None, views: int = 0,
                      seed: int = 0) -> VerifierExamples:
     """Regions of ``logit_map(image)`` (the model's binary logit at its input size) on the labelled
-    ICDAR folders ``[(folder, ids), ...]``; with ``views`` > 0, also on that many ``random_view``\ s
-    of each image (drawn from ``seed``: the same seed gives the same views)."""
+    ICDAR folders ``[(folder, ids), ...]``; with ``views`` > 0, also on that many ``random_view``
+    results per image (drawn from ``seed``: the same seed gives the same views)."""
     datasets = [IcdarFolder(folder, ids) for folder, ids in folders]
     total, done = sum(len(d) for d in datasets), 0
     rng = np.random.default_rng(seed)
