@@ -132,10 +132,10 @@ def main(argv: list[str] | None = None) -> int:
     models = {"mininet fp32": str(args.fp32), "mininet int8": str(args.int8), "ppocr-det fp32": peer}
     verified = {}
     if args.verifier:
+        int8_verified = {f"int8 + {label}": load_predictor(str(args.int8), size, args.threads, verifier=path)
+                         for label, path in {"verifier": args.verifier, **also_verifiers}.items()}
         verified = {"fp32 + verifier": load_predictor(str(args.fp32), size, args.threads, verifier=args.verifier),
-                    "int8 + verifier": load_predictor(str(args.int8), size, args.threads, verifier=args.verifier)}
-        verified.update({f"int8 + {label}": load_predictor(str(args.int8), size, args.threads, verifier=path)
-                         for label, path in also_verifiers.items()})
+                    **int8_verified}
         models.update(verified)
     accuracy: dict = {}
     images: list[np.ndarray] = []
@@ -171,7 +171,7 @@ def main(argv: list[str] | None = None) -> int:
     }
     if verified and images:
         pipelines = {"mininet int8": load_predictor(str(args.int8), size, args.threads),
-                     **{k: v for k, v in verified.items() if k.startswith("int8 + ")}, "ppocr-det fp32": peer}
+                     **int8_verified, "ppocr-det fp32": peer}
         out["end_to_end"] = end_to_end(images, args.e2e_rounds, pipelines)
         e = out["end_to_end"]
         for label in also_verifiers:

@@ -225,11 +225,13 @@ class Progress:
         self.done, self.label, self.t0, self._last_line = 0.0, "", time.monotonic(), 0.0
         self._drawn = False
 
-    def stage(self, label: str, total: int | None = None) -> None:
-        """A new step (resets the count when ``total`` is given)."""
+    def stage(self, label: str, total: int | None = None, unit: str | None = None) -> None:
+        """A new step (resets the count when ``total`` is given; ``unit``: what it counts now)."""
         self.label = label
         if total is not None:
             self.total, self.done = total, 0.0
+        if unit is not None:
+            self.unit = unit
         if self.enabled and not self.tty:
             self._line(force=True)
         self._draw()

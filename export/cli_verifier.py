@@ -102,8 +102,7 @@ def main(argv: list[str] | None = None) -> int:
                                             seed=args.seed)
             except (ValueError, TypeError) as e:
                 raise cli.UsageError(str(e)) from None
-            bar.stage("training")
-            bar.unit = "epochs"
+            bar.stage("training", unit="epochs")
             net, summary = train_verifier(examples, recipe, progress=lambda i, n: bar.update(i, n))
         summary.update({"model": str(model), "model_sha256": _sha256(model), "data": labels, "views": args.views})
         try:
