@@ -8,11 +8,11 @@ from torch import nn
 
 from mininet.models.enet import ENet
 from mininet.models.erfnet import ERFNet
-from mininet.models.mininet import MiniNet, MiniNetReLU
+from mininet.models.mininet import MiniNet, MiniNetReLU, MiniNetReLULowRank
 
-__all__ = ["MiniNet", "MiniNetReLU", "ERFNet", "ENet", "get_model", "list_models", "MODELS"]
+__all__ = ["MiniNet", "MiniNetReLU", "MiniNetReLULowRank", "ERFNet", "ENet", "get_model", "list_models", "MODELS"]
 
-MODELS: dict[str, Callable[..., nn.Module]] = {"mininet": MiniNet, "mininet-relu": MiniNetReLU, "erfnet": ERFNet, "enet": ENet}
+MODELS: dict[str, Callable[..., nn.Module]] = {"mininet": MiniNet, "mininet-relu": MiniNetReLU, "mininet-relu-lr": MiniNetReLULowRank, "erfnet": ERFNet, "enet": ENet}
 
 
 def list_models() -> list[str]:

@@ -6,10 +6,12 @@ last 1x3 convolution of a module only and horizontally only, TF-'SAME' alignment
 full-resolution logits. Reference: ``Mininet.py`` of https://github.com/Shathe/MiniNet-v1 (HEAD
 ``6a52277``), the code of the paper https://ieeexplore.ieee.org/abstract/document/8793923.
 
-:class:`MiniNetReLU` (``"mininet-relu"``) is the one variant: the same layers and weights, with
+:class:`MiniNetReLU` (``"mininet-relu"``) is a variant: the same layers and weights, with
 ReLU for SELU and plain dropout for alpha dropout. ONNX Runtime fuses a ReLU into the Conv before
 it (FP32) and drops it into QLinearConv's output range (INT8), while SELU is a separate pass with
 no INT8 kernel; the layer shapes match, so a MiniNet checkpoint can initialise it.
+:class:`MiniNetReLULowRank` (``"mininet-relu-lr"``) is ``mininet-relu`` with its hidden
+upsamplings factored into a 1x1 convolution and a narrower transposed one (half the MACs).
 """
 
 from __future__ import annotations
@@ -21,7 +23,8 @@ from torch import nn
 from edge.contract import SIZE_MULTIPLE
 from mininet.models.layers import SameConvTranspose2d, SeparableConv2d
 
-__all__ = ["MiniNet", "MiniNetReLU", "MiniNetModule", "Downsample", "Upsample", "ACTIVATIONS"]
+__all__ = ["MiniNet", "MiniNetReLU", "MiniNetReLULowRank", "MiniNetModule", "Downsample", "Upsample",
+           "LowRankUpsample", "ACTIVATIONS"]
 
 # activation name -> (function, the dropout that keeps its statistics)
 ACTIVATIONS = {"selu": (F.selu, nn.AlphaDropout), "relu": (F.relu, nn.Dropout)}
@@ -58,6 +61,32 @@ class Upsample(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         x = self.deconv(x)
         return x if self.last else self.act(x)
+
+
+class LowRankUpsample(nn.Module):
+    """An :class:`Upsample` factored through ``rank`` channels: a 1x1 convolution (no bias, no
+    activation) into the transposed 3x3 convolution. Same function class as the full layer when
+    ``rank >= in_ch``; fewer MACs when ``rank`` is well below ``in_ch`` (see ``from_dense``)."""
+
+    def __init__(self, in_ch: int, out_ch: int, rank: int, activation: str = "selu"):
+        super().__init__()
+        self.reduce = nn.Conv2d(in_ch, rank, 1, bias=False)
+        self.up = Upsample(rank, out_ch, activation=activation)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.up(self.reduce(x))
+
+    @staticmethod
+    def from_dense(weight: torch.Tensor, rank: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """(1x1 weight [rank, in, 1, 1], transposed weight [rank, out, 3, 3]) whose product is the
+        best rank-``rank`` approximation (truncated SVD, the singular values split evenly) of a
+        transposed weight [in, out, 3, 3]."""
+        cin = weight.shape[0]
+        u, s, vh = torch.linalg.svd(weight.reshape(cin, -1).double(), full_matrices=False)
+        root = s[:rank].sqrt()
+        reduce = (u[:, :rank] * root).T.reshape(rank, cin, 1, 1)
+        up = (root[:, None] * vh[:rank]).reshape(rank, *weight.shape[1:])
+        return reduce.to(weight.dtype), up.to(weight.dtype)
 
 
 class MiniNetModule(nn.Module):
@@ -160,3 +189,37 @@ class MiniNetReLU(MiniNet):
     layers, parameters and MACs, cheaper activations on ONNX Runtime's CPU kernels."""
 
     activation = "relu"
+
+
+
+class MiniNetReLULowRank(MiniNetReLU):
+    """``mininet-relu`` with its five hidden upsamplings factored (``"mininet-relu-lr"``): each
+    transposed 3x3 convolution C_in -> C_out becomes a 1x1 convolution C_in -> r followed by the
+    transposed 3x3 r -> C_out, with the ranks r of ``RANKS``. 1,986,531 parameters and 0.268 GMAC at
+    512x256, against 3,058,435 and 0.526 for ``mininet-relu``. A ``mininet-relu`` (or ``mininet``)
+    state dict initialises it through each layer's truncated SVD (``adapt_state_dict``; every other
+    weight as it is), which is how ``edge-factorize`` makes one from a trained checkpoint."""
+
+    # layer -> rank; chosen on the text model's validation images (models/mininet-text/training/v2-lowrank/)
+    RANKS = {"up1": 64, "up2": 32, "up_join": 24, "up3": 16, "up4": 12}
+
+    def __init__(self, num_classes: int, dropout: float = 0.25):
+        super().__init__(num_classes, dropout)
+        for name, rank in self.RANKS.items():
+            dense = getattr(self, name).deconv.deconv
+            setattr(self, name, LowRankUpsample(dense.in_channels, dense.out_channels, rank, activation=self.activation))
+
+    @classmethod
+    def adapt_state_dict(cls, state: dict, src_arch: str) -> dict:
+        """A ``mininet-relu`` or ``mininet`` state dict as this model's, its upsamplings factored;
+        any other state dict as it is (``load_state_dict`` then says what does not fit)."""
+        if src_arch not in ("mininet", "mininet-relu"):
+            return state
+        state = dict(state)
+        for name, rank in cls.RANKS.items():
+            w = state.pop(f"{name}.deconv.deconv.weight")
+            reduce, up = LowRankUpsample.from_dense(w, rank)
+            state[f"{name}.reduce.weight"] = reduce
+            state[f"{name}.up.deconv.deconv.weight"] = up
+            state[f"{name}.up.deconv.deconv.bias"] = state.pop(f"{name}.deconv.deconv.bias")
+        return state
