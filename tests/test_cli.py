@@ -39,9 +39,9 @@ def _all_parsers(p: argparse.ArgumentParser, name: str):
                 yield from _all_parsers(sp, f"{name} {sub}")
 
 
-def test_the_ten_commands_are_all_here():
+def test_the_eleven_commands_are_all_here():
     assert set(SCRIPTS) == {"edge-export", "edge-profile", "edge-train", "edge-eval-seg", "edge-queue", "edge-ground",
-                            "edge-keygen", "edge-daemon", "edge-replay", "edge-train-verifier"}
+                            "edge-keygen", "edge-daemon", "edge-replay", "edge-train-verifier", "edge-factorize"}
 
 
 @pytest.mark.parametrize("script", sorted(SCRIPTS))
@@ -195,7 +195,8 @@ def test_drone_install_commands_say_what_is_missing_in_one_line(tmp_path):
     ck = REPO / "models" / "dev" / "mininet-text-quick.pt"
     for module, args, prog in (("mininet.cli_train", ["--config", str(REPO / "configs" / "mininet-text.toml")], "edge-train"),
                                ("export.cli", [str(ck), "-o", str(tmp_path / "x")], "edge-export"),
-                               ("mininet.cli_eval", [str(ck), str(tmp_path)], "edge-eval-seg")):
+                               ("mininet.cli_eval", [str(ck), str(tmp_path)], "edge-eval-seg"),
+                               ("mininet.cli_factorize", [str(ck), "-o", str(tmp_path / "f.pt")], "edge-factorize")):
         r = _without_torch(module, *args)
         lines = r.stderr.strip().splitlines()
         assert r.returncode == 3 and lines == [f"{prog} needs the [train] extra: pip install 'mininet-edge[train]'"], \

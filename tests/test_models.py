@@ -8,9 +8,9 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from mininet.macs import count_macs  # noqa: E402
-from mininet.models import ENet, ERFNet, MiniNet, MiniNetReLU, get_model, list_models  # noqa: E402
+from mininet.models import ENet, ERFNet, MiniNet, MiniNetReLU, MiniNetReLULowRank, get_model, list_models  # noqa: E402
 from mininet.models.layers import SameConvTranspose2d, SeparableConv2d  # noqa: E402
-from mininet.models.mininet import MiniNetModule  # noqa: E402
+from mininet.models.mininet import LowRankUpsample, MiniNetModule  # noqa: E402
 
 
 def n_params(m: torch.nn.Module) -> int:
@@ -153,7 +153,7 @@ def test_baselines_reject_sizes_not_divisible_by_8(cls):
 
 
 def test_registry():
-    assert list_models() == ["enet", "erfnet", "mininet", "mininet-relu"]
+    assert list_models() == ["enet", "erfnet", "mininet", "mininet-relu", "mininet-relu-lr"]
     assert isinstance(get_model("MiniNet", 2), MiniNet)
     with pytest.raises(ValueError, match="unknown architecture 'segformer'"):
         get_model("segformer", 2)
@@ -191,3 +191,59 @@ def test_relu_variant_has_mininets_layers_and_other_activations():
         assert float(relu.d1(x).min()) >= 0.0 and float(v1.d1(x).min()) < 0.0
     with pytest.raises(ValueError, match="unknown activation"):
         MiniNetModule(8, 8, activation="gelu")
+
+
+def test_lowrank_variant_counts_and_shapes():
+    lr = get_model("mininet-relu-lr", 2)
+    assert isinstance(lr, MiniNetReLULowRank) and isinstance(lr, MiniNetReLU)
+    assert n_params(lr) == 1_986_531
+    assert count_macs(lr, (1, 3, 256, 512)).total == 267_645_440   # against 525,701,632 for mininet-relu
+    for name, rank in MiniNetReLULowRank.RANKS.items():
+        layer = getattr(lr, name)
+        assert isinstance(layer, LowRankUpsample) and layer.reduce.out_channels == rank
+    with torch.no_grad():
+        assert lr.eval()(torch.randn(1, 3, 64, 128)).shape == (1, 2, 64, 128)
+
+
+def test_lowrank_factors_are_the_truncated_svd():
+    torch.manual_seed(0)
+    w = torch.randn(40, 6, 3, 3)
+    s = torch.linalg.svd(w.reshape(40, -1), full_matrices=False).S
+    for rank in (5, 20, 54):
+        reduce, up = LowRankUpsample.from_dense(w, rank)
+        assert reduce.shape == (rank, 40, 1, 1) and up.shape == (rank, 6, 3, 3)
+        approx = reduce.reshape(rank, 40).T @ up.reshape(rank, -1)
+        err = float(((approx - w.reshape(40, -1)) ** 2).sum())
+        assert err == pytest.approx(float((s[rank:] ** 2).sum()), rel=1e-4, abs=1e-6)  # Eckart-Young
+
+
+def test_lowrank_layer_at_full_rank_is_the_dense_layer():
+    torch.manual_seed(1)
+    from mininet.models.mininet import Upsample
+
+    dense = Upsample(12, 5, activation="relu").eval()
+    torch.nn.init.normal_(dense.deconv.deconv.bias)
+    low = LowRankUpsample(12, 5, rank=12, activation="relu").eval()
+    r, u = LowRankUpsample.from_dense(dense.deconv.deconv.weight.detach(), 12)
+    low.load_state_dict({"reduce.weight": r, "up.deconv.deconv.weight": u, "up.deconv.deconv.bias": dense.deconv.deconv.bias})
+    x = torch.randn(2, 12, 7, 9)
+    with torch.no_grad():
+        assert torch.allclose(low(x), dense(x), atol=1e-5)
+
+
+def test_a_relu_checkpoint_initialises_the_lowrank_variant():
+    torch.manual_seed(2)
+    relu = MiniNetReLU(2).eval()
+    lr = MiniNetReLULowRank(2).eval()
+    state = lr.adapt_state_dict(relu.state_dict(), "mininet-relu")
+    lr.load_state_dict(state)                                      # every key fits, none left over
+    dense = relu.state_dict()
+    factored = {f"{n}." for n in MiniNetReLULowRank.RANKS}
+    kept = [k for k in dense if not any(k.startswith(p) for p in factored)]
+    assert kept and all(torch.equal(state[k], dense[k]) for k in kept)   # every other weight as it is
+    assert torch.equal(state["up_join.up.deconv.deconv.bias"], relu.state_dict()["up_join.deconv.deconv.bias"])
+    # a state dict of another architecture passes through untouched (load_state_dict then fails)
+    other = {"x": torch.zeros(1)}
+    assert lr.adapt_state_dict(other, "enet") is other
+    with pytest.raises(RuntimeError):
+        lr.load_state_dict(lr.adapt_state_dict(relu.state_dict(), "enet"))

@@ -217,6 +217,58 @@ def test_init_from_fine_tunes_from_another_run(tmp_path):
         assert torch.allclose(v, b["model"][k], atol=1e-6), k
 
 
+def _relu_checkpoint(path: Path, seed: int = 0) -> Path:
+    from mininet.checkpoint import save_checkpoint
+    from mininet.models import MiniNetReLU
+
+    torch.manual_seed(seed)
+    return save_checkpoint(path, {"arch": "mininet-relu", "num_classes": 2, "model": MiniNetReLU(2).state_dict(),
+                                  "metrics": {"text_iou": 12.5}, "iteration": 7, "optimizer": {"state": {}}})
+
+
+def test_factorize_writes_a_lowrank_checkpoint_that_loads(tmp_path, capsys):
+    from mininet.checkpoint import state_dict_sha256
+    from mininet.cli_factorize import main as factorize_main
+    from mininet.models import MiniNetReLULowRank
+
+    src = _relu_checkpoint(tmp_path / "relu.pt")
+    assert factorize_main([str(src), "-o", str(tmp_path / "lr.pt")]) == 0
+    assert "1,986,531 parameters" in capsys.readouterr().err
+    model, meta = load_checkpoint(tmp_path / "lr.pt")
+    assert isinstance(model, MiniNetReLULowRank) and meta["arch"] == "mininet-relu-lr"
+    raw = read_checkpoint(tmp_path / "lr.pt")
+    # the source's scores are not this model's; its resume state does not fit it
+    assert raw["metrics"] == {} and "optimizer" not in raw
+    assert raw["factorized_from"]["metrics"] == {"text_iou": 12.5}
+    assert raw["factorized_from"]["model_hash"] == state_dict_sha256(read_checkpoint(src)["model"])
+    expected = MiniNetReLULowRank.adapt_state_dict(read_checkpoint(src)["model"], "mininet-relu")
+    assert all(torch.equal(raw["model"][k], v) for k, v in expected.items())
+    # bad input: one line, exit 2, nothing written
+    (tmp_path / "junk.pt").write_bytes(b"junk")
+    for args, says in ((["missing.pt"], "checkpoint not found"), ([str(tmp_path / "junk.pt")], "cannot read checkpoint"),
+                       ([str(src), "--arch", "mininet"], "not a factored architecture"),
+                       ([str(src), "--arch", "segformer"], "unknown architecture")):
+        assert factorize_main([*args, "-o", str(tmp_path / "bad.pt")]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and says in err[0], err
+    assert not (tmp_path / "bad.pt").exists()
+
+
+@pytest.mark.slow
+def test_init_from_a_relu_run_factors_it_into_the_lowrank_variant(tmp_path):
+    from mininet.models import MiniNetReLULowRank
+
+    src = _relu_checkpoint(tmp_path / "relu.pt", seed=3)
+    ft = load_config(write_recipe(tmp_path / "b", iterations=1),
+                     ['model.arch="mininet-relu-lr"', f'train.init_from="{src}"', "train.lr=1e-12", "train.lr_min=0.0"])
+    train(ft, tmp_path / "b" / "run", progress=False)
+    b = read_checkpoint(tmp_path / "b" / "run" / "last.pt")
+    assert b["arch"] == "mininet-relu-lr"
+    expected = MiniNetReLULowRank.adapt_state_dict(read_checkpoint(src)["model"], "mininet-relu")
+    for k, v in expected.items():
+        assert torch.allclose(v, b["model"][k], atol=1e-6), k
+
+
 @pytest.mark.slow
 def test_cli_trains_and_reports_bad_input(tmp_path, capsys):
     cfg = write_recipe(tmp_path, iterations=2)

@@ -83,10 +83,13 @@ class LowRankUpsample(nn.Module):
         transposed weight [in, out, 3, 3]."""
         cin = weight.shape[0]
         u, s, vh = torch.linalg.svd(weight.reshape(cin, -1).double(), full_matrices=False)
-        root = s[:rank].sqrt()
-        reduce = (u[:, :rank] * root).T.reshape(rank, cin, 1, 1)
-        up = (root[:, None] * vh[:rank]).reshape(rank, *weight.shape[1:])
-        return reduce.to(weight.dtype), up.to(weight.dtype)
+        k = min(rank, s.numel())  # a rank above the matrix's own is exact; the extra channels are zeros
+        root = s[:k].sqrt()
+        reduce = torch.zeros(rank, cin, dtype=torch.float64)
+        up = torch.zeros(rank, vh.shape[1], dtype=torch.float64)
+        reduce[:k] = (u[:, :k] * root).T
+        up[:k] = root[:, None] * vh[:k]
+        return reduce.reshape(rank, cin, 1, 1).to(weight.dtype), up.reshape(rank, *weight.shape[1:]).to(weight.dtype)
 
 
 class MiniNetModule(nn.Module):

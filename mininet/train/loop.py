@@ -325,17 +325,22 @@ def train(config: dict, out_dir: str | Path, resume: str | Path | None = None,
             # fine-tuning: weights from another run, fresh optimizer and schedule
             src = read_checkpoint(tcfg["init_from"], map_location=device)
             # another architecture may initialise this one when its layers are the same
-            # (mininet -> mininet-relu); a mismatch is an error, never a partial load
+            # (mininet -> mininet-relu) or when it factors them (mininet-relu -> mininet-relu-lr,
+            # by truncated SVD); a mismatch is an error, never a partial load
+            state = src["model"]
+            adapt = getattr(model, "adapt_state_dict", None)
+            if adapt is not None and src["arch"] != mcfg["arch"]:
+                state = adapt(state, str(src["arch"]).lower())
             fits = int(src["num_classes"]) == num_classes
             if fits and src["arch"] != mcfg["arch"]:
                 try:
-                    model.load_state_dict(src["model"])
+                    model.load_state_dict(state)
                 except RuntimeError:
                     fits = False
             if not fits:
                 raise ValueError(f"train.init_from {tcfg['init_from']}: a {src['arch']} with {src['num_classes']} "
                                  f"classes cannot initialise a {mcfg['arch']} with {num_classes}")
-            model.load_state_dict(src["model"])
+            model.load_state_dict(state)
             elapsed = float(src.get("train_seconds", 0.0))  # wall time includes the pre-training
         # class frequencies from the training distribution itself (augmented samples far past
         # the indices training uses, so counting does not touch the training stream)
