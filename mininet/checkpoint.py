@@ -24,7 +24,7 @@ from mininet.models import get_model, list_models
 
 __all__ = [
     "CheckpointError", "FORMAT_VERSION", "config_hash", "state_dict_sha256", "save_checkpoint",
-    "read_checkpoint", "load_checkpoint", "release_checkpoint",
+    "read_checkpoint", "load_checkpoint", "release_checkpoint", "RESUME_KEYS",
 ]
 
 FORMAT_VERSION = 1
@@ -125,11 +125,12 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
     return model, meta
 
 
-_RESUME_ONLY = ("optimizer", "scheduler", "rng", "model_train")
+# what only resuming a run needs; a release and a factored copy leave it out
+RESUME_KEYS = ("optimizer", "scheduler", "rng", "model_train")
 
 
 def release_checkpoint(src: str | Path, dst: str | Path) -> Path:
     """Copy of a training checkpoint without the resume state (optimizer, schedule, RNG): a third
     of the size, everything ``load_checkpoint`` and ``export`` read is kept."""
     data = read_checkpoint(src)
-    return save_checkpoint(dst, {k: v for k, v in data.items() if k not in _RESUME_ONLY})
+    return save_checkpoint(dst, {k: v for k, v in data.items() if k not in RESUME_KEYS})

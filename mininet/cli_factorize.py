@@ -27,7 +27,7 @@ def build_parser() -> cli.Parser:
 
 def factorize(src_path: str | Path, arch: str, out: str | Path) -> dict:
     """Write ``src_path`` as ``arch`` to ``out``; returns a summary (parameters, the source)."""
-    from mininet.checkpoint import (_RESUME_ONLY, CheckpointError, read_checkpoint, save_checkpoint,
+    from mininet.checkpoint import (RESUME_KEYS, CheckpointError, read_checkpoint, save_checkpoint,
                                     state_dict_sha256)
     from mininet.models import MODELS, get_model
 
@@ -45,7 +45,7 @@ def factorize(src_path: str | Path, arch: str, out: str | Path) -> dict:
     except RuntimeError as e:
         raise CheckpointError(f"{src_path}: a {src['arch']} checkpoint cannot become {arch}: "
                               f"{str(e).strip().splitlines()[0]}") from None
-    data = {k: v for k, v in src.items() if k not in _RESUME_ONLY}
+    data = {k: v for k, v in src.items() if k not in RESUME_KEYS}
     data.update(arch=arch.lower(), model=model.state_dict(), metrics={},
                 factorized_from={"path": str(src_path), "arch": src["arch"],
                                  "model_hash": state_dict_sha256(src["model"]),

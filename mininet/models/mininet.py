@@ -194,7 +194,6 @@ class MiniNetReLU(MiniNet):
     activation = "relu"
 
 
-
 class MiniNetReLULowRank(MiniNetReLU):
     """``mininet-relu`` with its five hidden upsamplings factored (``"mininet-relu-lr"``): each
     transposed 3x3 convolution C_in -> C_out becomes a 1x1 convolution C_in -> r followed by the
