@@ -29,17 +29,16 @@ def factorize(src_path: str | Path, arch: str, out: str | Path) -> dict:
     """Write ``src_path`` as ``arch`` to ``out``; returns a summary (parameters, the source)."""
     from mininet.checkpoint import (RESUME_KEYS, CheckpointError, read_checkpoint, save_checkpoint,
                                     state_dict_sha256)
-    from mininet.models import MODELS, get_model
+    from mininet.models import get_model
 
     src = read_checkpoint(src_path)
-    builder = MODELS.get(arch.lower())
-    if builder is None:
-        raise cli.UsageError(f"unknown architecture {arch!r}; known: {', '.join(sorted(MODELS))}")
-    adapt = getattr(builder, "adapt_state_dict", None)
-    if adapt is None:
+    try:
+        model = get_model(arch, int(src["num_classes"]))
+    except ValueError as e:  # an unknown name: get_model's message lists the known ones
+        raise cli.UsageError(str(e)) from None
+    if not hasattr(model, "adapt_state_dict"):
         raise cli.UsageError(f"{arch} is not a factored architecture (it has no adapt_state_dict)")
-    model = get_model(arch, int(src["num_classes"]))
-    state = adapt(src["model"], str(src["arch"]).lower())
+    state = model.adapt_state_dict(src["model"], str(src["arch"]).lower())
     try:
         model.load_state_dict(state)
     except RuntimeError as e:

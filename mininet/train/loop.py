@@ -328,11 +328,10 @@ def train(config: dict, out_dir: str | Path, resume: str | Path | None = None,
             # (mininet -> mininet-relu) or when it factors them (mininet-relu -> mininet-relu-lr,
             # by truncated SVD); a mismatch is an error, never a partial load
             state = src["model"]
-            adapt = getattr(model, "adapt_state_dict", None)
-            if adapt is not None and src["arch"] != mcfg["arch"]:
-                state = adapt(state, str(src["arch"]).lower())
+            if src["arch"] != mcfg["arch"] and hasattr(model, "adapt_state_dict"):
+                state = model.adapt_state_dict(state, str(src["arch"]).lower())
             fits = int(src["num_classes"]) == num_classes
-            if fits and src["arch"] != mcfg["arch"]:
+            if fits:
                 try:
                     model.load_state_dict(state)
                 except RuntimeError:
@@ -340,7 +339,6 @@ def train(config: dict, out_dir: str | Path, resume: str | Path | None = None,
             if not fits:
                 raise ValueError(f"train.init_from {tcfg['init_from']}: a {src['arch']} with {src['num_classes']} "
                                  f"classes cannot initialise a {mcfg['arch']} with {num_classes}")
-            model.load_state_dict(state)
             elapsed = float(src.get("train_seconds", 0.0))  # wall time includes the pre-training
         # class frequencies from the training distribution itself (augmented samples far past
         # the indices training uses, so counting does not touch the training stream)
