@@ -13,7 +13,7 @@ onnxruntime 1.4.4, the [eval] extra), all fed the same input size:
     python bench/peers.py --fp32 build/export/model.onnx --int8 build/export/model.int8.onnx \
         [--data ../shared/data] [--input-size 512x256] [--rounds 8] [--json out.json] \
         [--also LABEL=PATH ...] [--verifier models/mininet-text/text-verifier.onnx]
-        [--also-verifier LABEL=PATH ...]
+        [--also-verifier LABEL=PATH ...] [--also-pipeline LABEL=MODEL,VERIFIER ...]
 
 ``--also`` times more ONNX models in the same interleaved rounds (latency only), e.g. the previous
 release's INT8 beside a new export, so a change is measured against the peer in one run.
@@ -24,7 +24,9 @@ whole path from the BGR frame to the text mask, interleaved per image: MiniNet I
 verifier, and the peer with its own DB box post-processing. There the verifier's cost depends on
 how many regions each image has, so a random input would not do. ``--also-verifier LABEL=V2``
 adds INT8 + V2 to both tables (scored, and timed end to end in the same interleaved rounds), so a
-new verifier is measured against the shipped one in one run.
+new verifier is measured against the shipped one in one run. ``--also-pipeline LABEL=M,V`` adds
+another INT8 model with its own verifier (e.g. the shipped release's pair beside a candidate's) to
+both tables the same way, so two releases are timed end to end in the same rounds.
 
 The host line says what the figures hold for (CPU model, ISA tier, VNNI or not).
 """
@@ -93,6 +95,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--also-verifier", action="append", default=[], metavar="LABEL=PATH",
                     help="another text verifier on the INT8 model, scored and timed end to end beside "
                          "--verifier's (repeatable)")
+    ap.add_argument("--also-pipeline", action="append", default=[], metavar="LABEL=MODEL,VERIFIER",
+                    help="another INT8 model with its own text verifier, scored and timed end to end beside "
+                         "--verifier's (repeatable)")
     args = ap.parse_args(argv)
     also: dict[str, Path] = {}
     also_verifiers: dict[str, Path] = {}
@@ -103,11 +108,20 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"peers: error: {option} wants LABEL=PATH, got {spec!r}", file=sys.stderr)
                 return 2
             table[label.strip()] = Path(path)
-    if also_verifiers and not args.verifier:
-        print("peers: error: --also-verifier needs --verifier (the one it is compared with)", file=sys.stderr)
+    also_pipelines: dict[str, tuple[Path, Path]] = {}
+    for spec in args.also_pipeline:
+        label, sep, paths = spec.partition("=")
+        model, comma, verifier = paths.rpartition(",")
+        if not sep or not label.strip() or not comma or not model or not verifier:
+            print(f"peers: error: --also-pipeline wants LABEL=MODEL,VERIFIER, got {spec!r}", file=sys.stderr)
+            return 2
+        also_pipelines[label.strip()] = (Path(model), Path(verifier))
+    if (also_verifiers or also_pipelines) and not args.verifier:
+        print("peers: error: --also-verifier and --also-pipeline need --verifier (the pair they are compared with)",
+              file=sys.stderr)
         return 2
     for p in (args.fp32, args.int8, *also.values(), *([args.verifier] if args.verifier else []),
-              *also_verifiers.values()):
+              *also_verifiers.values(), *(p for pair in also_pipelines.values() for p in pair)):
         if not p.is_file():
             print(f"peers: error: model not found: {p}", file=sys.stderr)
             return 2
@@ -134,6 +148,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.verifier:
         int8_verified = {f"int8 + {label}": load_predictor(str(args.int8), size, args.threads, verifier=path)
                          for label, path in {"verifier": args.verifier, **also_verifiers}.items()}
+        int8_verified.update({label: load_predictor(str(m), size, args.threads, verifier=v)
+                              for label, (m, v) in also_pipelines.items()})
         verified = {"fp32 + verifier": load_predictor(str(args.fp32), size, args.threads, verifier=args.verifier),
                     **int8_verified}
         models.update(verified)
@@ -179,6 +195,11 @@ def main(argv: list[str] | None = None) -> int:
                 e[f"int8 + {label}"]["p50_ms"] / e["int8 + verifier"]["p50_ms"], 3)
             out["ratios"][f"end_to_end_{label}_cpu_over_verifier_cpu"] = round(
                 e[f"int8 + {label}"]["cpu_ms_per_image"] / e["int8 + verifier"]["cpu_ms_per_image"], 3)
+        for label in also_pipelines:
+            out["ratios"][f"end_to_end_{label}_p50_over_int8_verifier_p50"] = round(
+                e[label]["p50_ms"] / e["int8 + verifier"]["p50_ms"], 3)
+            out["ratios"][f"end_to_end_{label}_cpu_over_int8_verifier_cpu"] = round(
+                e[label]["cpu_ms_per_image"] / e["int8 + verifier"]["cpu_ms_per_image"], 3)
         out["ratios"]["end_to_end_peer_p50_over_int8_verifier_p50"] = round(
             e["ppocr-det fp32"]["p50_ms"] / e["int8 + verifier"]["p50_ms"], 3)
         out["ratios"]["end_to_end_peer_cpu_over_int8_verifier_cpu"] = round(

@@ -39,9 +39,10 @@ def _all_parsers(p: argparse.ArgumentParser, name: str):
                 yield from _all_parsers(sp, f"{name} {sub}")
 
 
-def test_the_eleven_commands_are_all_here():
+def test_the_twelve_commands_are_all_here():
     assert set(SCRIPTS) == {"edge-export", "edge-profile", "edge-train", "edge-eval-seg", "edge-queue", "edge-ground",
-                            "edge-keygen", "edge-daemon", "edge-replay", "edge-train-verifier", "edge-factorize"}
+                            "edge-keygen", "edge-daemon", "edge-replay", "edge-train-verifier", "edge-factorize",
+                            "edge-ensemble-verifier"}
 
 
 @pytest.mark.parametrize("script", sorted(SCRIPTS))
@@ -69,7 +70,8 @@ def test_output_folder_config_and_json_follow_one_spelling():
         assert {"-o", "--out"} <= out_flag[s], s
     for s in ("edge-train", "edge-queue", "edge-daemon"):
         assert "--config" in out_flag[s], s
-    for s in ("edge-export", "edge-profile", "edge-train", "edge-eval-seg", "edge-replay", "edge-train-verifier"):
+    for s in ("edge-export", "edge-profile", "edge-train", "edge-eval-seg", "edge-replay", "edge-train-verifier",
+              "edge-ensemble-verifier"):
         assert "--json" in out_flag[s], s
 
 

@@ -260,3 +260,118 @@ def test_views_and_crop_size_reach_the_exported_verifier(tmp_path, capsys):
         err = capsys.readouterr().err
         assert code == 2
         assert match in err and err.count("\n") <= 1
+
+
+# --- ensembles ------------------------------------------------------------------------------
+
+def make_affine_verifier(path, scale: float, shift: float, settings: dict | None = None):
+    """Like ``make_max_logit_verifier`` with p = sigmoid(scale * (max_logit - shift))."""
+    from onnx import TensorProto, helper
+
+    nodes = [
+        helper.make_node("Gather", ["features", "col"], ["top"], axis=1),
+        helper.make_node("Sub", ["top", "shift"], ["d"]),
+        helper.make_node("Mul", ["d", "scale"], ["z"]),
+        helper.make_node("Sigmoid", ["z"], ["text_probability"]),
+    ]
+    graph = helper.make_graph(
+        nodes, "affine_verifier",
+        [helper.make_tensor_value_info("crops", TensorProto.FLOAT, ["K", 2, 32, 96]),
+         helper.make_tensor_value_info("features", TensorProto.FLOAT, ["K", len(FEATURES)])],
+        [helper.make_tensor_value_info("text_probability", TensorProto.FLOAT, ["K"])],
+        [helper.make_tensor("col", TensorProto.INT64, [], [FEATURES.index("max_logit")]),
+         helper.make_tensor("shift", TensorProto.FLOAT, [], [shift]),
+         helper.make_tensor("scale", TensorProto.FLOAT, [], [scale])],
+    )
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    model.ir_version = 8
+    p = model.metadata_props.add()
+    p.key, p.value = META_VERIFIER, json.dumps(settings or _settings(model_sha256="ab" * 32))
+    onnx.save(model, str(path))
+    return path
+
+
+def test_ensemble_is_the_mean_of_its_members_and_keeps_their_settings(tmp_path, capsys):
+    from export.cli_ensemble_verifier import main as ensemble_main
+
+    # members that disagree about the weak region (max logit 1): one keeps it, two drop it
+    members = [make_affine_verifier(tmp_path / f"m{i}.onnx", scale, shift)
+               for i, (scale, shift) in enumerate(((4.0, 0.5), (4.0, 2.0), (1.0, 2.5)))]
+    out = tmp_path / "ens.onnx"
+    assert ensemble_main([*map(str, members), "-o", str(out), "--json", "-q"]) == 0
+    assert json.loads(capsys.readouterr().out)["members"] == list(map(str, members))
+    ens = TextVerifier(out)
+    singles = [TextVerifier(m) for m in members]
+    lm, frame = two_region_map(), np.full((64, 128, 3), 100, np.uint8)
+    want = np.mean([v.scores(frame, lm) for v in singles], axis=0)
+    assert np.allclose(ens.scores(frame, lm), want, atol=1e-6)
+    assert [v.scores(frame, lm)[1] >= 0.5 for v in singles] == [True, False, False]
+    assert ens.filter(frame, lm).sum() == 400  # the weak region: mean p below 0.5, dropped
+    import hashlib
+    meta = ens.settings
+    assert meta["model_sha256"] == "ab" * 32 and meta["threshold"] == 0.5 and meta["features"] == list(FEATURES)
+    assert [m["sha256"] for m in meta["members"]] == [hashlib.sha256(m.read_bytes()).hexdigest() for m in members]
+
+
+@pytest.mark.parametrize("case, match", [
+    ("one", "at least two"),
+    ("missing", "text verifier not found"),
+    ("corrupt", "not an ONNX file"),
+    ("other-model", "differs from .* in model_sha256"),
+    ("other-threshold", "differs from .* in threshold"),
+    ("nested", "already an ensemble"),
+    ("no-metadata", "not a text verifier"),
+])
+def test_ensemble_refuses_members_that_do_not_belong_together(tmp_path, capsys, case, match):
+    from export.cli_ensemble_verifier import main as ensemble_main
+    from export.verifier import ensemble_verifiers
+
+    a = make_affine_verifier(tmp_path / "a.onnx", 4.0, 2.0)
+    b = make_affine_verifier(tmp_path / "b.onnx", 2.0, 1.0)
+    members = [a, b]
+    if case == "one":
+        members = [a]
+    elif case == "missing":
+        members = [a, tmp_path / "nowhere.onnx"]
+    elif case == "corrupt":
+        (tmp_path / "b.onnx").write_bytes(b"\x00garbage")
+    elif case == "other-model":
+        make_affine_verifier(b, 2.0, 1.0, _settings(model_sha256="cd" * 32))
+    elif case == "other-threshold":
+        make_affine_verifier(b, 2.0, 1.0, _settings(model_sha256="ab" * 32, threshold=0.4))
+    elif case == "nested":
+        members = [a, ensemble_verifiers([a, b], tmp_path / "e.onnx")]
+    elif case == "no-metadata":
+        make_max_logit_verifier(b, settings=False)
+    out = tmp_path / "out.onnx"
+    assert ensemble_main([*map(str, members), "-o", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("edge-ensemble-verifier: error:") and err.count("\n") == 1
+    import re
+    assert re.search(match, err), err
+    assert not out.exists()
+
+
+@pytest.mark.slow
+def test_seeds_train_each_member_as_its_seed_would(tmp_path, capsys):
+    pytest.importorskip("torch")
+    from export.cli_verifier import main as train_main
+    from export.verifier import ensemble_verifiers
+
+    model = make_red_text_model(tmp_path / "red.onnx", 128, 64)
+    train = make_red_word_folder(tmp_path / "train", 6, seed=0)
+    common = [str(model), "--data", str(train), "--epochs", "2", "--threads", "1", "--views", "1"]
+    for s in (0, 1):
+        assert train_main([*common, "--seed", str(s), "-o", str(tmp_path / f"s{s}.onnx"), "-q"]) == 0
+    capsys.readouterr()
+    assert train_main([*common, "--seeds", "0,1", "-o", str(tmp_path / "ens.onnx"), "--json", "-q"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["seeds"] == [0, 1] and [m["seed"] for m in summary["members"]] == [0, 1]
+    by_hand = ensemble_verifiers([tmp_path / "s0.onnx", tmp_path / "s1.onnx"], tmp_path / "by-hand.onnx")
+    assert (tmp_path / "ens.onnx").read_bytes() == by_hand.read_bytes()
+    assert (tmp_path / "s0.onnx").read_bytes() != (tmp_path / "s1.onnx").read_bytes()  # the seeds do differ
+    for bad in ("0", "0,0", "a,b"):
+        with pytest.raises(SystemExit) as e:
+            train_main([*common, "--seeds", bad, "-o", str(tmp_path / "x.onnx")])
+        assert e.value.code == 2
+    assert "two or more different seeds" in capsys.readouterr().err
