@@ -149,7 +149,8 @@ def main(argv: list[str] | None = None) -> int:
                     ensemble_verifiers(paths, out)
                 except OSError as e:
                     raise cli.RuntimeFailure(f"cannot write {out}: {e.strerror or e}") from None
-            summary = {**runs[0], "train_seconds": round(sum(r["train_seconds"] for r in runs), 1),
+            recipe = {**runs[0]["recipe"], "seed": None}  # per member below
+            summary = {**runs[0], "recipe": recipe, "train_seconds": round(sum(r["train_seconds"] for r in runs), 1),
                        "regions": sum(r["regions"] for r in runs), "text_regions": sum(r["text_regions"] for r in runs),
                        "parameters": sum(r["parameters"] for r in runs), "seeds": args.seeds,
                        "members": [{"seed": s, **{k: r[k] for k in ("regions", "text_regions", "train_seconds")}}
