@@ -68,7 +68,10 @@ def _settings(model: onnx.ModelProto, name: str) -> dict:
     meta = {p.key: p.value for p in model.metadata_props}
     if META_VERIFIER not in meta:
         raise ValueError(f"{name}: not a text verifier (no {META_VERIFIER} metadata)")
-    return json.loads(meta[META_VERIFIER])
+    try:
+        return json.loads(meta[META_VERIFIER])
+    except ValueError:
+        raise ValueError(f"{name}: its {META_VERIFIER} metadata is not JSON") from None
 
 
 def ensemble_verifiers(paths: Sequence[str | Path], out: str | Path) -> Path:

@@ -321,6 +321,7 @@ def test_ensemble_is_the_mean_of_its_members_and_keeps_their_settings(tmp_path, 
     ("other-threshold", "differs from .* in threshold"),
     ("nested", "already an ensemble"),
     ("no-metadata", "not a text verifier"),
+    ("bad-json", "metadata is not JSON"),
 ])
 def test_ensemble_refuses_members_that_do_not_belong_together(tmp_path, capsys, case, match):
     from export.cli_ensemble_verifier import main as ensemble_main
@@ -343,6 +344,10 @@ def test_ensemble_refuses_members_that_do_not_belong_together(tmp_path, capsys, 
         members = [a, ensemble_verifiers([a, b], tmp_path / "e.onnx")]
     elif case == "no-metadata":
         make_max_logit_verifier(b, settings=False)
+    elif case == "bad-json":
+        m = onnx.load(str(b))
+        m.metadata_props[0].value = "{not json"
+        onnx.save(m, str(b))
     out = tmp_path / "out.onnx"
     assert ensemble_main([*map(str, members), "-o", str(out)]) == 2
     err = capsys.readouterr().err
