@@ -11,6 +11,7 @@ from typing import TYPE_CHECKING, Sequence
 import onnx
 from onnx import helper
 
+from edge.onnx_session import first_line
 from edge.text_verifier import FEATURES, META_VERIFIER, CropSpec
 
 if TYPE_CHECKING:
@@ -91,8 +92,7 @@ def ensemble_verifiers(paths: Sequence[str | Path], out: str | Path) -> Path:
         try:
             m = onnx.load_model_from_string(raw)
         except Exception as e:  # noqa: BLE001 - protobuf's decode errors have no common type
-            raise ValueError(f"{p}: not an ONNX file ({str(e).splitlines()[0] if str(e) else type(e).__name__})") \
-                from None
+            raise ValueError(f"{p}: not an ONNX file ({first_line(e)})") from None
         s = _settings(m, str(p))
         if "members" in s:
             raise ValueError(f"{p}: already an ensemble; give its members instead")

@@ -3,7 +3,9 @@ training and export (mininet.verifier), and edge-train-verifier / edge-eval-seg 
 
 from __future__ import annotations
 
+import hashlib
 import json
+import re
 
 import cv2
 import numpy as np
@@ -307,7 +309,6 @@ def test_ensemble_is_the_mean_of_its_members_and_keeps_their_settings(tmp_path, 
     assert np.allclose(ens.scores(frame, lm), want, atol=1e-6)
     assert [v.scores(frame, lm)[1] >= 0.5 for v in singles] == [True, False, False]
     assert ens.filter(frame, lm).sum() == 400  # the weak region: mean p below 0.5, dropped
-    import hashlib
     meta = ens.settings
     assert meta["model_sha256"] == "ab" * 32 and meta["threshold"] == 0.5 and meta["features"] == list(FEATURES)
     assert [m["sha256"] for m in meta["members"]] == [hashlib.sha256(m.read_bytes()).hexdigest() for m in members]
@@ -352,7 +353,6 @@ def test_ensemble_refuses_members_that_do_not_belong_together(tmp_path, capsys, 
     assert ensemble_main([*map(str, members), "-o", str(out)]) == 2
     err = capsys.readouterr().err
     assert err.startswith("edge-ensemble-verifier: error:") and err.count("\n") == 1
-    import re
     assert re.search(match, err), err
     assert not out.exists()
 
