@@ -10,6 +10,8 @@ from pathlib import Path
 
 import cv2
 
+from mininet.data.icdar2015 import read_icdar_gt
+
 
 def main(src: str, dst: str, ids: range = range(1, 201)) -> None:
     s, d = Path(src), Path(dst)
@@ -22,11 +24,8 @@ def main(src: str, dst: str, ids: range = range(1, 201)) -> None:
         image = cv2.resize(image, (960, 640), interpolation=cv2.INTER_AREA)
         image = cv2.resize(image, (768, 432), interpolation=cv2.INTER_AREA)
         cv2.imwrite(str(d / "images" / f"img_{i}.jpg"), image, [cv2.IMWRITE_JPEG_QUALITY, 90])
-        lines = []
-        for line in (s / "gt" / f"gt_img_{i}.txt").read_text(encoding="utf-8-sig").splitlines():
-            if line.strip():
-                parts = line.split(",", 8)
-                lines.append(",".join([str(round(int(v) * 0.6)) for v in parts[:8]] + [parts[8]]))
+        lines = [",".join([str(round(int(v) * 0.6)) for v in w.quad.ravel()] + [w.text])
+                 for w in read_icdar_gt(s / "gt" / f"gt_img_{i}.txt")]
         (d / "gt" / f"gt_img_{i}.txt").write_text("\n".join(lines) + "\n", encoding="utf-8")
 
 
