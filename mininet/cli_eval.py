@@ -11,6 +11,7 @@ import sys
 from pathlib import Path
 
 from edge import cli
+from edge.text_regions import SHAPES
 
 PROG = "edge-eval-seg"
 TORCH_SUFFIXES = (".pt", ".pth")
@@ -35,6 +36,11 @@ def build_parser() -> cli.Parser:
                          "models/mininet-text/text-verifier.onnx is the shipped one)")
     ap.add_argument("--compare-verifier", metavar="ONNX", help="the same for MODEL_B (e.g. MODEL_B = MODEL: what the "
                                                               "verifier buys, paired)")
+    ap.add_argument("--region-shape", choices=SHAPES, default="nearest",
+                    help="how MODEL's text regions are drawn at the image's size (edge.text_regions): the map "
+                         "nearest-neighbour (default), its logits bilinear, each region's convex hull, or its "
+                         "rotated rectangle")
+    ap.add_argument("--compare-region-shape", choices=SHAPES, default="nearest", help="the same for MODEL_B")
     ap.add_argument("--bootstrap", type=int, default=4000, metavar="N", help="bootstrap resamples for --compare")
     cli.add_json(ap, "the whole result (one object)")
     cli.add_alias(ap, "--progress", dest="old_progress", action="store_true")  # progress is on by default now
@@ -59,6 +65,8 @@ def _human(result: dict) -> str:
         name = m.get("path") or m.get("name") or "model"
         if m.get("verifier"):
             name += f" + verifier {m['verifier']}"
+        if m.get("region_shape"):
+            name += f" ({m['region_shape']} regions)"
         return (f"{name}: text IoU {r['iou']:.2f} %, precision {r['precision']:.2f} %, recall {r['recall']:.2f} % "
                 f"on {r['images']} images at {r['input_size']}")
     if "delta" in result:
@@ -88,6 +96,8 @@ def main(argv: list[str] | None = None) -> int:
                 _check_model(m)
             if args.compare_verifier and not args.compare:
                 raise ValueError("--compare-verifier needs --compare MODEL_B")
+            if args.compare_region_shape != "nearest" and not args.compare:
+                raise ValueError("--compare-region-shape needs --compare MODEL_B")
             for v in (args.verifier, args.compare_verifier):
                 if v and not Path(v).is_file():
                     raise ValueError(f"text verifier not found: {v}")
@@ -102,10 +112,12 @@ def main(argv: list[str] | None = None) -> int:
                 if args.compare:
                     result = compare_folder(args.model, args.compare, args.folder, size, ids=ids,
                                             threads=args.threads, boot=args.bootstrap, progress=prog,
-                                            verifiers=(args.verifier, args.compare_verifier))
+                                            verifiers=(args.verifier, args.compare_verifier),
+                                            region_shapes=(args.region_shape, args.compare_region_shape))
                 else:
                     result = evaluate_folder(args.model, args.folder, size, ids=ids, threads=args.threads,
-                                             progress=prog, verifier=args.verifier)
+                                             progress=prog, verifier=args.verifier,
+                                             region_shape=args.region_shape)
             except (ValueError, TypeError, RuntimeError) as e:
                 raise cli.UsageError(str(e)) from None
         print(json.dumps(result, indent=2) if args.json else _human(result))

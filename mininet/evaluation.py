@@ -21,7 +21,7 @@ from mininet.data.icdar2015 import IGNORE_INDEX, IcdarFolder
 
 __all__ = [
     "SegmentationMetrics", "binary_scores", "Predictor", "TorchPredictor", "OnnxPredictor", "PeerPredictor",
-    "VerifiedPredictor", "load_predictor", "PEER_MODELS",
+    "VerifiedPredictor", "ShapedPredictor", "load_predictor", "PEER_MODELS",
     "evaluate_folder", "compare_folder", "paired_iou_difference", "parse_size",
 ]
 
@@ -111,6 +111,41 @@ class Predictor:
     def logit_map(self, image: np.ndarray) -> np.ndarray:
         """The binary logit l_text - l_background (float32 H × W at the input size) of a two-class model."""
         raise TypeError(f"{type(self).__name__} has no logit map (a text verifier needs a MiniNet model)")
+
+    def frame_text(self, image: np.ndarray) -> np.ndarray:
+        """Boolean text mask at the image's own size: the label map, nearest-neighbour."""
+        text_class = self.class_names.index("text") if "text" in self.class_names else 1
+        pred = (self.predict(image) == text_class).astype(np.uint8)
+        return cv2.resize(pred, (image.shape[1], image.shape[0]), interpolation=cv2.INTER_NEAREST).astype(bool)
+
+
+class ShapedPredictor(Predictor):
+    """A two-class MiniNet predictor whose text regions are drawn at the image's size in one of
+    ``edge.text_regions.SHAPES`` (``nearest`` is what :meth:`Predictor.frame_text` does)."""
+
+    def __init__(self, inner: Predictor, shape: str):
+        from edge.text_regions import SHAPES
+
+        if shape not in SHAPES:
+            raise ValueError(f"unknown region shape {shape!r}; choose one of {', '.join(SHAPES)}")
+        self.inner = inner
+        self.shape = shape
+        self.input_size = inner.input_size
+        self.class_names = inner.class_names
+        self.description = {**inner.description, "region_shape": shape}
+
+    def predict(self, image: np.ndarray) -> np.ndarray:
+        return self.inner.predict(image)
+
+    def logit_map(self, image: np.ndarray) -> np.ndarray:
+        return self.inner.logit_map(image)
+
+    def frame_text(self, image: np.ndarray) -> np.ndarray:
+        from edge.text_regions import frame_mask
+
+        if isinstance(self.inner, VerifiedPredictor):
+            return self.inner.frame_text(image, self.shape)
+        return frame_mask(self.inner.logit_map(image), (image.shape[1], image.shape[0]), self.shape)
 
 
 class TorchPredictor(Predictor):
@@ -221,6 +256,16 @@ class VerifiedPredictor(Predictor):
     def logit_map(self, image: np.ndarray) -> np.ndarray:
         return self.inner.logit_map(image)
 
+    def frame_text(self, image: np.ndarray, shape: str = "nearest") -> np.ndarray:
+        """The kept regions at the image's size, drawn as ``shape`` (``edge.text_regions``)."""
+        from edge.text_regions import frame_mask
+        from edge.text_verifier import find_regions
+
+        logits = self.inner.logit_map(image)
+        regions = find_regions(logits, self.verifier.map_threshold)
+        keep = self.verifier.scores(image, logits, regions) >= self.verifier.threshold
+        return frame_mask(logits, (image.shape[1], image.shape[0]), shape, keep, self.verifier.map_threshold, regions)
+
 
 class PeerPredictor(Predictor):
     """The off-the-shelf text detector (PP-OCRv4 det, ``edge.evaluation.ppocr``) fed the same input
@@ -244,10 +289,16 @@ PEER_MODELS = ("ppocr-det",)
 
 
 def load_predictor(model, input_size: tuple[int, int] | None = None, threads: int | None = None,
-                   device: str = "cpu", verifier: str | Path | None = None) -> Predictor:
+                   device: str = "cpu", verifier: str | Path | None = None,
+                   region_shape: str = "nearest") -> Predictor:
     """``model``: a checkpoint path (.pt/.pth), an ONNX path (.onnx), an ``nn.Module``, or the name
     of a peer (``ppocr-det``: PP-OCRv4's detector, at ``input_size``, default 512x256).
-    ``verifier``: a text verifier (``edge.text_verifier``) applied to the model's text regions."""
+    ``verifier``: a text verifier (``edge.text_verifier``) applied to the model's text regions.
+    ``region_shape``: how the model's regions are drawn at image size (``edge.text_regions.SHAPES``)."""
+    if region_shape != "nearest":
+        if isinstance(model, str) and model in PEER_MODELS and not Path(model).exists():
+            raise ValueError("a region shape applies to a MiniNet model, not to the peer (its boxes are its own)")
+        return ShapedPredictor(load_predictor(model, input_size, threads, device, verifier), region_shape)
     if verifier is not None:
         if isinstance(model, str) and model in PEER_MODELS and not Path(model).exists():
             raise ValueError("a text verifier applies to a MiniNet model, not to the peer")
@@ -286,12 +337,9 @@ def _image_counts(predictors: list[Predictor], data: IcdarFolder,
     for k in range(len(data)):
         image, target = data[k]
         for j, predictor in enumerate(predictors):
-            text_class = predictor.class_names.index("text") if "text" in predictor.class_names else 1
             t = time.perf_counter()
-            labels = predictor.predict(image)
+            pred = predictor.frame_text(image).astype(np.uint8)
             infer[j] += time.perf_counter() - t
-            pred = (labels == text_class).astype(np.uint8)
-            pred = cv2.resize(pred, (image.shape[1], image.shape[0]), interpolation=cv2.INTER_NEAREST)
             m = SegmentationMetrics(2)
             m.update(pred, target)
             b = m.binary(1)
@@ -323,17 +371,19 @@ def _result(predictor: Predictor, data: IcdarFolder, folder, counts: np.ndarray,
 def evaluate_folder(model, folder: str | Path, input_size: tuple[int, int] | None = None, *,
                     ids: set[int] | None = None, threads: int | None = None, device: str = "cpu",
                     progress: Callable[[int, int], None] | None = None,
-                    per_image: bool = False, verifier: str | Path | None = None) -> dict[str, Any]:
+                    per_image: bool = False, verifier: str | Path | None = None,
+                    region_shape: str = "nearest") -> dict[str, Any]:
     """Binary text metrics of ``model`` on an ICDAR-2015-layout folder.
 
     Each image is preprocessed to the model input (``edge.contract.preprocess``), predicted, the
-    label map resized back to the original size (nearest) and compared with the rasterised quads;
+    label map resized back to the original size (nearest; or its regions drawn there as
+    ``region_shape``, ``edge.text_regions``) and compared with the rasterised quads;
     ``###`` regions are ignored, counts are summed over all images. Returns percent values:
     ``iou``, ``precision``, ``recall``, plus ``images``, ``input_size``, pixel counts and timing.
     ``per_image``: also ``per_image_counts``, each image's text (tp, fp, fn) pixels, for paired
     comparisons (``paired_iou_difference``).
     """
-    predictor = load_predictor(model, input_size, threads, device, verifier)
+    predictor = load_predictor(model, input_size, threads, device, verifier, region_shape)
     data = IcdarFolder(folder, ids)
     t0 = time.perf_counter()
     counts, infer = _image_counts([predictor], data, progress)
@@ -347,10 +397,12 @@ def compare_folder(model_a, model_b, folder: str | Path, input_size: tuple[int, 
                    ids: set[int] | None = None, threads: int | None = None, device: str = "cpu",
                    boot: int = 4000, seed: int = 0,
                    progress: Callable[[int, int], None] | None = None,
-                   verifiers: tuple[str | Path | None, str | Path | None] = (None, None)) -> dict[str, Any]:
+                   verifiers: tuple[str | Path | None, str | Path | None] = (None, None),
+                   region_shapes: tuple[str, str] = ("nearest", "nearest")) -> dict[str, Any]:
     """Both models' metrics on the same images (as ``evaluate_folder``) and b − a text IoU with
     its paired bootstrap interval (``paired_iou_difference``), under ``delta``."""
-    predictors = [load_predictor(m, input_size, threads, device, v) for m, v in zip((model_a, model_b), verifiers)]
+    predictors = [load_predictor(m, input_size, threads, device, v, r)
+                  for m, v, r in zip((model_a, model_b), verifiers, region_shapes)]
     data = IcdarFolder(folder, ids)
     t0 = time.perf_counter()
     counts, infer = _image_counts(predictors, data, progress)
