@@ -112,16 +112,20 @@ class Predictor:
         """The binary logit l_text - l_background (float32 H × W at the input size) of a two-class model."""
         raise TypeError(f"{type(self).__name__} has no logit map (a text verifier needs a MiniNet model)")
 
-    def frame_text(self, image: np.ndarray) -> np.ndarray:
-        """Boolean text mask at the image's own size: the label map, nearest-neighbour."""
+    def frame_text(self, image: np.ndarray, shape: str = "nearest") -> np.ndarray:
+        """Boolean text mask at the image's own size: the label map nearest-neighbour, or (a
+        two-class model) its regions drawn as ``shape`` (``edge.text_regions``)."""
+        if shape != "nearest":
+            from edge.text_regions import frame_mask
+            return frame_mask(self.logit_map(image), (image.shape[1], image.shape[0]), shape)
         text_class = self.class_names.index("text") if "text" in self.class_names else 1
         pred = (self.predict(image) == text_class).astype(np.uint8)
         return cv2.resize(pred, (image.shape[1], image.shape[0]), interpolation=cv2.INTER_NEAREST).astype(bool)
 
 
 class ShapedPredictor(Predictor):
-    """A two-class MiniNet predictor whose text regions are drawn at the image's size in one of
-    ``edge.text_regions.SHAPES`` (``nearest`` is what :meth:`Predictor.frame_text` does)."""
+    """A two-class MiniNet predictor (with or without a verifier) whose text regions are drawn at
+    the image's size in one of ``edge.text_regions.SHAPES`` instead of ``nearest``."""
 
     def __init__(self, inner: Predictor, shape: str):
         from edge.text_regions import SHAPES
@@ -140,12 +144,8 @@ class ShapedPredictor(Predictor):
     def logit_map(self, image: np.ndarray) -> np.ndarray:
         return self.inner.logit_map(image)
 
-    def frame_text(self, image: np.ndarray) -> np.ndarray:
-        from edge.text_regions import frame_mask
-
-        if isinstance(self.inner, VerifiedPredictor):
-            return self.inner.frame_text(image, self.shape)
-        return frame_mask(self.inner.logit_map(image), (image.shape[1], image.shape[0]), self.shape)
+    def frame_text(self, image: np.ndarray, shape: str | None = None) -> np.ndarray:
+        return self.inner.frame_text(image, shape or self.shape)
 
 
 class TorchPredictor(Predictor):
@@ -331,7 +331,7 @@ def load_predictor(model, input_size: tuple[int, int] | None = None, threads: in
 def _image_counts(predictors: list[Predictor], data: IcdarFolder,
                   progress: Callable[[int, int], None] | None = None) -> tuple[np.ndarray, list[float]]:
     """Per-model, per-image text (tp, fp, fn) pixel counts, shape (models, N, 3), and each model's
-    seconds spent in inference. Each image and its ground truth is read once for all models."""
+    seconds spent in inference (prediction, and its text mask drawn at the image's size). Each image and its ground truth is read once for all models."""
     counts = np.zeros((len(predictors), len(data), 3), np.int64)
     infer = [0.0] * len(predictors)
     for k in range(len(data)):
