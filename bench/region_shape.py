@@ -26,21 +26,10 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from edge.text_regions import SHAPES, frame_mask  # noqa: E402
+from edge.text_verifier import find_regions  # noqa: E402
+from mininet.data.synthtext import video_frames  # noqa: E402
 from mininet.evaluation import OnnxPredictor  # noqa: E402
 from profiles.hostinfo import host_cpu  # noqa: E402
-
-
-def read_frames(path: Path, count: int) -> list[np.ndarray]:
-    cap = cv2.VideoCapture(str(path))
-    total = int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) or count
-    frames = []
-    for i in np.linspace(0, total - 1, count).astype(int):
-        cap.set(cv2.CAP_PROP_POS_FRAMES, int(i))
-        ok, f = cap.read()
-        if ok:
-            frames.append(f)
-    cap.release()
-    return frames
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -59,7 +48,7 @@ def main(argv: list[str] | None = None) -> int:
             return 2
     cv2.setNumThreads(1)
     model = OnnxPredictor(args.model, threads=args.threads)
-    frames = read_frames(args.video, args.frames)
+    frames = video_frames(args.video, args.frames)
     if not frames:
         print(f"region_shape: error: no frames read from {args.video}", file=sys.stderr)
         return 2
@@ -82,7 +71,7 @@ def main(argv: list[str] | None = None) -> int:
                 logits = model.logit_map(img)
                 wall["model"].append(time.perf_counter() - t)
                 if r == 0:
-                    regions.append(int(cv2.connectedComponents((logits > 0).astype(np.uint8))[0] - 1))
+                    regions.append(find_regions(logits).count)
                 order = SHAPES[(i + r) % len(SHAPES):] + SHAPES[:(i + r) % len(SHAPES)]
                 for shape in order:
                     t = time.perf_counter()

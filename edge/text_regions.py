@@ -61,22 +61,19 @@ def frame_mask(logit_map: np.ndarray, frame_size: tuple[int, int], shape: str = 
     fw, fh = int(frame_size[0]), int(frame_size[1])
     logit_map = np.asarray(logit_map, np.float32)
     mh, mw = logit_map.shape
-    if keep is None and shape in ("nearest", "bilinear"):  # no regions needed
-        if shape == "nearest":
-            return cv2.resize((logit_map > threshold).astype(np.uint8), (fw, fh),
-                              interpolation=cv2.INTER_NEAREST).astype(bool)
-        return cv2.resize(logit_map, (fw, fh), interpolation=cv2.INTER_LINEAR) > threshold
-    regions = regions if regions is not None else find_regions(logit_map, threshold)
-    kept = np.ones(regions.count, bool) if keep is None else np.asarray(keep, bool).reshape(-1)
-    if kept.shape[0] != regions.count:
-        raise ValueError(f"keep has {kept.shape[0]} flags for {regions.count} regions")
+    dropped = None  # map pixels of the regions not kept; None: every region is kept
+    if keep is not None or shape in ("hull", "rect"):
+        regions = regions if regions is not None else find_regions(logit_map, threshold)
+        kept = np.ones(regions.count, bool) if keep is None else np.asarray(keep, bool).reshape(-1)
+        if kept.shape[0] != regions.count:
+            raise ValueError(f"keep has {kept.shape[0]} flags for {regions.count} regions")
+        if keep is not None:
+            dropped = np.concatenate([[False], ~kept])[regions.labels]
     if shape == "nearest":
-        lut = np.concatenate([[False], kept])
-        return cv2.resize(lut[regions.labels].astype(np.uint8), (fw, fh), interpolation=cv2.INTER_NEAREST).astype(bool)
+        text = logit_map > threshold if dropped is None else (logit_map > threshold) & ~dropped
+        return cv2.resize(text.astype(np.uint8), (fw, fh), interpolation=cv2.INTER_NEAREST).astype(bool)
     if shape == "bilinear":
-        lut = np.concatenate([[False], ~kept])
-        dropped = lut[regions.labels]
-        m = np.where(dropped, np.minimum(logit_map, REJECTED_LOGIT), logit_map)
+        m = logit_map if dropped is None else np.where(dropped, np.minimum(logit_map, REJECTED_LOGIT), logit_map)
         return cv2.resize(m, (fw, fh), interpolation=cv2.INTER_LINEAR) > threshold
     sx, sy = fw / mw, fh / mh
     out = np.zeros((fh, fw), np.uint8)

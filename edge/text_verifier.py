@@ -147,9 +147,12 @@ class TextVerifier:
         crops, feats = region_inputs(image_bgr, logit_map, regions, self.spec)
         return np.asarray(self.session.run(None, {"crops": crops, "features": feats})[0], np.float32).reshape(-1)
 
+    def keep(self, image_bgr: np.ndarray, logit_map: np.ndarray) -> tuple[Regions, np.ndarray]:
+        """The map's regions and, per region, whether the verifier keeps it (bool, (K,))."""
+        regions = find_regions(logit_map, self.map_threshold)
+        return regions, self.scores(image_bgr, logit_map, regions) >= self.threshold
+
     def filter(self, image_bgr: np.ndarray, logit_map: np.ndarray) -> np.ndarray:
         """Boolean text mask at the map's resolution: the map's regions that the verifier keeps."""
-        regions = find_regions(logit_map, self.map_threshold)
-        keep = np.zeros(regions.count + 1, bool)
-        keep[1:] = self.scores(image_bgr, logit_map, regions) >= self.threshold
-        return keep[regions.labels]
+        regions, kept = self.keep(image_bgr, logit_map)
+        return np.concatenate([[False], kept])[regions.labels]

@@ -48,9 +48,9 @@ def build_parser() -> cli.Parser:
 
 
 def _check_model(name: str) -> None:
-    from mininet.evaluation import PEER_MODELS
+    from mininet.evaluation import is_peer
 
-    if name in PEER_MODELS and not Path(name).exists():
+    if is_peer(name):
         return
     p = Path(name)
     if not p.is_file():

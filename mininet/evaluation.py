@@ -21,7 +21,7 @@ from mininet.data.icdar2015 import IGNORE_INDEX, IcdarFolder
 
 __all__ = [
     "SegmentationMetrics", "binary_scores", "Predictor", "TorchPredictor", "OnnxPredictor", "PeerPredictor",
-    "VerifiedPredictor", "ShapedPredictor", "load_predictor", "PEER_MODELS",
+    "VerifiedPredictor", "ShapedPredictor", "load_predictor", "PEER_MODELS", "is_peer",
     "evaluate_folder", "compare_folder", "paired_iou_difference", "parse_size",
 ]
 
@@ -259,11 +259,9 @@ class VerifiedPredictor(Predictor):
     def frame_text(self, image: np.ndarray, shape: str = "nearest") -> np.ndarray:
         """The kept regions at the image's size, drawn as ``shape`` (``edge.text_regions``)."""
         from edge.text_regions import frame_mask
-        from edge.text_verifier import find_regions
 
         logits = self.inner.logit_map(image)
-        regions = find_regions(logits, self.verifier.map_threshold)
-        keep = self.verifier.scores(image, logits, regions) >= self.verifier.threshold
+        regions, keep = self.verifier.keep(image, logits)
         return frame_mask(logits, (image.shape[1], image.shape[0]), shape, keep, self.verifier.map_threshold, regions)
 
 
@@ -288,6 +286,11 @@ class PeerPredictor(Predictor):
 PEER_MODELS = ("ppocr-det",)
 
 
+def is_peer(model) -> bool:
+    """``model`` names a peer (and no file of that name is there)."""
+    return isinstance(model, str) and model in PEER_MODELS and not Path(model).exists()
+
+
 def load_predictor(model, input_size: tuple[int, int] | None = None, threads: int | None = None,
                    device: str = "cpu", verifier: str | Path | None = None,
                    region_shape: str = "nearest") -> Predictor:
@@ -296,16 +299,16 @@ def load_predictor(model, input_size: tuple[int, int] | None = None, threads: in
     ``verifier``: a text verifier (``edge.text_verifier``) applied to the model's text regions.
     ``region_shape``: how the model's regions are drawn at image size (``edge.text_regions.SHAPES``)."""
     if region_shape != "nearest":
-        if isinstance(model, str) and model in PEER_MODELS and not Path(model).exists():
+        if is_peer(model):
             raise ValueError("a region shape applies to a MiniNet model, not to the peer (its boxes are its own)")
         return ShapedPredictor(load_predictor(model, input_size, threads, device, verifier), region_shape)
     if verifier is not None:
-        if isinstance(model, str) and model in PEER_MODELS and not Path(model).exists():
+        if is_peer(model):
             raise ValueError("a text verifier applies to a MiniNet model, not to the peer")
         return VerifiedPredictor(load_predictor(model, input_size, threads, device), verifier)
     if isinstance(model, Predictor):
         return model
-    if isinstance(model, str) and model in PEER_MODELS and not Path(model).exists():
+    if is_peer(model):
         return PeerPredictor(tuple(input_size) if input_size else (512, 256), threads)
     if isinstance(model, (str, Path)):
         path = Path(model)

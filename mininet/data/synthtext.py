@@ -24,7 +24,7 @@ from PIL import Image, ImageDraw, ImageFont
 
 from mininet.data.icdar2015 import IGNORE_INDEX, icdar_pairs, rasterize_words, read_icdar_gt, read_image
 
-__all__ = ["SynthTextConfig", "SynthTextGenerator", "find_fonts", "load_vocabulary", "load_backgrounds"]
+__all__ = ["SynthTextConfig", "SynthTextGenerator", "find_fonts", "load_vocabulary", "load_backgrounds", "video_frames"]
 
 # Fonts that hold symbols or math rather than letters.
 _BAD_FONT = re.compile(r"(sym|math|emoji|cmex|cmsy|cmmi|lastresort|nonuni|display)", re.IGNORECASE)
@@ -78,7 +78,8 @@ class Background:
     mask: np.ndarray | None = None       # labels if the background is annotated (0/1/IGNORE)
 
 
-def _video_frames(path: Path, count: int) -> list[np.ndarray]:
+def video_frames(path: Path, count: int) -> list[np.ndarray]:
+    """``count`` frames spread evenly over a video (fewer if some cannot be read)."""
     cap = cv2.VideoCapture(str(path))
     n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) or 0
     frames = []
@@ -110,7 +111,7 @@ def load_backgrounds(sources: list[dict], max_side: int = 1024) -> list[Backgrou
         elif kind == "video":
             if not path.is_file():
                 raise ValueError(f"background video not found: {path}")
-            out += [Background(_shrink(f, max_side)) for f in _video_frames(path, int(src.get("frames", 30)))]
+            out += [Background(_shrink(f, max_side)) for f in video_frames(path, int(src.get("frames", 30)))]
         elif kind == "euroc":
             files = sorted((path / "mav0" / "cam0" / "data").glob("*.png"))[:: int(src.get("every", 5))]
             out += [Background(_shrink(read_image(p), max_side)) for p in files]
