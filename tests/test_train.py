@@ -85,6 +85,17 @@ def test_config_rejects_typos_and_applies_overrides(tmp_path):
         load_config(tmp_path / "broken.toml")
 
 
+def test_overrides_pick_a_source_of_the_list_by_its_index():
+    config = load_config(REPO / "configs" / "mininet-text-v2.toml", ["data.train.1.weight=3.0"])
+    weights = [source["weight"] for source in config["data"]["train"]]
+    base = [source["weight"] for source in load_config(REPO / "configs" / "mininet-text-v2.toml")["data"]["train"]]
+    assert weights[1] == 3.0 and base[1] != 3.0 and weights[:1] + weights[2:] == base[:1] + base[2:]
+    for bad, message in (("data.train.9.weight=1", "not an entry"), ("data.train.x.weight=1", "not an entry"),
+                         ("data.train.weight=1", "name an entry"), ("data.train.1.wieght=1", "unknown option")):
+        with pytest.raises(ValueError, match=message):
+            load_config(REPO / "configs" / "mininet-text-v2.toml", [bad])
+
+
 @pytest.mark.slow
 def test_resume_with_weight_average_is_exact_and_ships_the_average(tmp_path):
     cfg = load_config(write_recipe(tmp_path, iterations=4, extra="ema_decay = 0.5\niou_loss_weight = 1.0"))

@@ -71,7 +71,9 @@ def merge_config(user: dict, defaults: dict = DEFAULTS, where: str = "") -> dict
 
 
 def apply_overrides(config: dict, overrides: list[str]) -> dict:
-    """``section.key=value`` pairs (value parsed as TOML, else taken as a string)."""
+    """``section.key=value`` pairs (value parsed as TOML, else taken as a string). A number picks
+    an entry of a list of tables, counted from 0: ``data.train.1.weight=3.0`` sets the second
+    ``[[data.train]]`` source's weight."""
     config = copy.deepcopy(config)
     for item in overrides or []:
         key, sep, raw = item.partition("=")
@@ -84,9 +86,19 @@ def apply_overrides(config: dict, overrides: list[str]) -> dict:
         node = config
         parts = key.split(".")
         for p in parts[:-1]:
+            if isinstance(node, dict) and isinstance(node.get(p), list) and node[p] and all(isinstance(e, dict) for e in node[p]):
+                node = node[p]
+                continue
+            if isinstance(node, list):
+                if not p.isdigit() or int(p) >= len(node):
+                    raise ValueError(f"override {key!r}: {p!r} is not an entry of that list (0 to {len(node) - 1})")
+                node = node[int(p)]
+                continue
             if not isinstance(node.get(p), dict):
                 raise ValueError(f"override {key!r}: no section {p!r}")
             node = node[p]
+        if isinstance(node, list):
+            raise ValueError(f"override {key!r}: name an entry of the list, counted from 0, then its option")
         if parts[-1] not in node and node is not config.get("augment"):
             raise ValueError(f"override {key!r}: unknown option")
         node[parts[-1]] = value
