@@ -334,7 +334,8 @@ def load_predictor(model, input_size: tuple[int, int] | None = None, threads: in
 def _image_counts(predictors: list[Predictor], data: IcdarFolder,
                   progress: Callable[[int, int], None] | None = None) -> tuple[np.ndarray, list[float]]:
     """Per-model, per-image text (tp, fp, fn) pixel counts, shape (models, N, 3), and each model's
-    seconds spent in inference (prediction, and its text mask drawn at the image's size). Each image and its ground truth is read once for all models."""
+    seconds spent in inference (prediction, and its text mask drawn at the image's size). Each
+    image and its ground truth is read once for all models."""
     counts = np.zeros((len(predictors), len(data), 3), np.int64)
     infer = [0.0] * len(predictors)
     for k in range(len(data)):

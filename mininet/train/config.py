@@ -70,6 +70,11 @@ def merge_config(user: dict, defaults: dict = DEFAULTS, where: str = "") -> dict
     return out
 
 
+def _is_table_list(value) -> bool:
+    """A TOML array of tables, such as ``[[data.train]]``."""
+    return isinstance(value, list) and bool(value) and all(isinstance(e, dict) for e in value)
+
+
 def apply_overrides(config: dict, overrides: list[str]) -> dict:
     """``section.key=value`` pairs (value parsed as TOML, else taken as a string). A number picks
     an entry of a list of tables, counted from 0: ``data.train.1.weight=3.0`` sets the second
@@ -86,17 +91,14 @@ def apply_overrides(config: dict, overrides: list[str]) -> dict:
         node = config
         parts = key.split(".")
         for p in parts[:-1]:
-            if isinstance(node, dict) and isinstance(node.get(p), list) and node[p] and all(isinstance(e, dict) for e in node[p]):
-                node = node[p]
-                continue
             if isinstance(node, list):
-                if not p.isdigit() or int(p) >= len(node):
+                if not (p.isdigit() and int(p) < len(node)):
                     raise ValueError(f"override {key!r}: {p!r} is not an entry of that list (0 to {len(node) - 1})")
                 node = node[int(p)]
-                continue
-            if not isinstance(node.get(p), dict):
+            elif isinstance(node.get(p), dict) or _is_table_list(node.get(p)):
+                node = node[p]
+            else:
                 raise ValueError(f"override {key!r}: no section {p!r}")
-            node = node[p]
         if isinstance(node, list):
             raise ValueError(f"override {key!r}: name an entry of the list, counted from 0, then its option")
         if parts[-1] not in node and node is not config.get("augment"):
