@@ -380,3 +380,16 @@ def test_seeds_train_each_member_as_its_seed_would(tmp_path, capsys):
             train_main([*common, "--seeds", bad, "-o", str(tmp_path / "x.onnx")])
         assert e.value.code == 2
     assert "two or more different seeds" in capsys.readouterr().err
+
+
+def test_regions_are_labelled_as_opencv_default_labels_them():
+    """find_regions names its labelling algorithm for speed; the labels, their order and the stats
+    must stay those of cv2.connectedComponentsWithStats, which the shipped verifiers trained on."""
+    rng = np.random.default_rng(0)
+    noise = cv2.GaussianBlur(rng.normal(0, 1, (256, 512)).astype(np.float32), (0, 0), 3)
+    logit_map = noise * 40 - 0.5  # many blobs of every shape, some touching diagonally
+    regions = find_regions(logit_map)
+    count, labels, stats, _ = cv2.connectedComponentsWithStats((logit_map > 0).astype(np.uint8), connectivity=8)
+    assert regions.count == count - 1 > 20
+    np.testing.assert_array_equal(regions.labels, labels)
+    np.testing.assert_array_equal(regions.stats, stats)
