@@ -10,7 +10,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from mininet.data.icdar2015 import read_icdar_gt
+from mininet.data.icdar2015 import icdar_pairs, read_icdar_gt, read_image
 
 SPLITS = (("../shared/data/icdar2015_train", range(1, 901)),
           ("../shared/data/icdar2015_train", range(901, 1001)),
@@ -20,12 +20,10 @@ SPLITS = (("../shared/data/icdar2015_train", range(1, 901)),
 def word_sizes(folder: Path, ids: range, size=(512, 256)) -> tuple[np.ndarray, np.ndarray]:
     """(heights in input pixels, areas in input pixels) of the cared-for words."""
     heights, areas = [], []
-    for i in ids:
-        image = cv2.imread(str(folder / "images" / f"img_{i}.jpg"))
-        if image is None:
-            raise SystemExit(f"word_sizes: cannot read {folder / 'images' / f'img_{i}.jpg'}")
+    for _, image_path, gt_path in icdar_pairs(folder, set(ids)):
+        image = read_image(image_path)
         scale = np.array([size[0] / image.shape[1], size[1] / image.shape[0]])
-        for word in read_icdar_gt(folder / "gt" / f"gt_img_{i}.txt"):
+        for word in read_icdar_gt(gt_path):
             if word.text == "###":
                 continue
             q = word.quad.reshape(4, 2).astype(np.float64) * scale
@@ -37,7 +35,10 @@ def word_sizes(folder: Path, ids: range, size=(512, 256)) -> tuple[np.ndarray, n
 
 def main() -> None:
     for folder, ids in SPLITS:
-        h, a = word_sizes(Path(folder), ids)
+        try:
+            h, a = word_sizes(Path(folder), ids)
+        except ValueError as e:  # a missing folder or image, in one line
+            raise SystemExit(f"word_sizes: {e}") from None
         print(f"{Path(folder).name} {ids.start}-{ids.stop - 1}: {len(h)} words ({len(h) / len(ids):.1f} per image), "
               f"median height {np.median(h):.1f} px, text pixels per image {a.sum() / len(ids):.0f}, "
               f"words under 6 px {np.mean(h < 6) * 100:.0f} %, text pixels in words under 10 px "
